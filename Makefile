@@ -1,0 +1,36 @@
+# Two commands do everything on a fresh Debian machine (as root) or a cluster login node:
+#   make demo   install what is missing, run a small campaign with mpirun -n 2, analyze it
+#   make test   install what is missing, run the whole test suite
+VENV ?= .venv
+BIN := $(VENV)/bin
+export OMPI_ALLOW_RUN_AS_ROOT ?= 1
+export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM ?= 1
+export OMPI_MCA_rmaps_base_oversubscribe ?= 1
+DEMO_JOB ?= jobs/2d.yaml
+NP ?= 2
+PYTEST_ARGS ?=
+
+.PHONY: install test test-fast demo lint bench clean
+
+install:
+	VENV=$(VENV) bash scripts/install.sh
+
+test: install
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+test-fast: install
+	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+
+demo: install
+	PATH=$(CURDIR)/$(BIN):$$PATH mpirun -n $(NP) $(BIN)/hpcepm-campaign $(DEMO_JOB)
+	$(BIN)/hpcepm-analyze $$($(BIN)/python -c "import sys; from hpcepm.job import load_job; print(load_job(sys.argv[1]).output)" $(DEMO_JOB)) --out report/
+	@echo "report: report/report.md"
+
+lint: install
+	$(BIN)/ruff check hpcepm tests benchmarks
+
+bench: install
+	$(BIN)/python -m hpcepm.bench
+
+clean:
+	rm -rf report build *.egg-info

@@ -1,0 +1,163 @@
+"""What one sample is: its model parameters (`SampleParams`) and its reduced result (`Result`).
+
+This is the whole contract between the physics core and everything above it (campaign, store, analysis):
+the campaign builds a SampleParams and a seed per task, calls `hpcepm.engine.run`, and stores the Result.
+No MPI, no HDF5 here.
+
+Strain grid: gamma_k = k * dgamma, k = 0..K with K = round(gamma_max / dgamma) (gamma_max must be a
+multiple of dgamma to 1e-9 relative). sigma[k], n[k] are the exact values of the piecewise-linear AQS curve
+at gamma_k, after every avalanche triggered at a strain <= gamma_k.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from .kernel import check_shape
+
+VARIANTS = ("standard", "force_balanced", "random_thresholds")
+DEFAULT_R_RANDOM_THRESHOLDS = 0.45
+
+
+@dataclass(frozen=True)
+class SampleParams:
+    """Parameters of one AQS sample. Invalid values raise ValueError naming the parameter.
+
+    variant: 'standard' (P0 start, thresholds 1), 'force_balanced' (balanced Gaussian start of std R),
+    'random_thresholds' (P0 start with R, thresholds ~ Normal(M, 0.01) then Normal(1, 0.01) per yield).
+    threads: FFTW threads; part of the parameters because it may change the result's last bits.
+    snapshots: strains at which to record per-site plastic-event counts (each in [0, gamma_max]).
+    avalanches: keep the list of avalanches (strain, events, distinct sites, stress drop, n jump).
+    max_avalanche_steps: a runaway avalanche raises RuntimeError after this many steps (None: 100 N + 1000).
+    """
+
+    dim: int
+    L: int
+    R: float
+    variant: str = "standard"
+    M: float | None = None
+    gamma_max: float = 1.0
+    dgamma: float = 0.01
+    threads: int = 1
+    snapshots: tuple[float, ...] = ()
+    avalanches: bool = False
+    max_avalanche_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        check_shape(self.dim, self.L)
+        object.__setattr__(self, "dim", int(self.dim))
+        object.__setattr__(self, "L", int(self.L))
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {self.variant!r}")
+        if not _finite(self.R) or self.R <= 0:
+            raise ValueError(f"R must be a finite number > 0, got {self.R!r}")
+        if self.variant == "random_thresholds":
+            if self.M is None or not _finite(self.M) or self.M <= 0:
+                raise ValueError(f"M must be a finite number > 0 for variant random_thresholds, got {self.M!r}")
+        elif self.M is not None:
+            raise ValueError(f"M is only used by variant random_thresholds, got M={self.M!r}")
+        if not _finite(self.dgamma) or self.dgamma <= 0:
+            raise ValueError(f"dgamma must be a finite number > 0, got {self.dgamma!r}")
+        if not _finite(self.gamma_max) or self.gamma_max < 0:
+            raise ValueError(f"gamma_max must be a finite number >= 0, got {self.gamma_max!r}")
+        ratio = self.gamma_max / self.dgamma
+        if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+            raise ValueError(f"gamma_max ({self.gamma_max}) must be a multiple of dgamma ({self.dgamma})")
+        if isinstance(self.threads, bool) or not isinstance(self.threads, (int, np.integer)) or self.threads < 1:
+            raise ValueError(f"threads must be an integer >= 1, got {self.threads!r}")
+        snaps = tuple(float(s) for s in self.snapshots)
+        if any(not (0.0 <= s <= self.gamma_max) for s in snaps) or list(snaps) != sorted(set(snaps)):
+            raise ValueError(f"snapshots must be increasing strains in [0, gamma_max], got {self.snapshots!r}")
+        object.__setattr__(self, "snapshots", snaps)
+        if self.max_avalanche_steps is not None and self.max_avalanche_steps < 1:
+            raise ValueError(f"max_avalanche_steps must be >= 1, got {self.max_avalanche_steps!r}")
+
+    @property
+    def N(self) -> int:
+        return self.L**self.dim
+
+    @property
+    def K(self) -> int:
+        """Index of the last grid point: the grid has K + 1 strains."""
+        return int(round(self.gamma_max / self.dgamma))
+
+    @property
+    def grid(self) -> np.ndarray:
+        return np.arange(self.K + 1, dtype=np.float64) * self.dgamma
+
+    @property
+    def step_limit(self) -> int:
+        return self.max_avalanche_steps if self.max_avalanche_steps is not None else 100 * self.N + 1000
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["snapshots"] = list(self.snapshots)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SampleParams:
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown sample parameter(s): {', '.join(sorted(unknown))}")
+        d = dict(d)
+        if "snapshots" in d:
+            d["snapshots"] = tuple(d["snapshots"])
+        return cls(**d)
+
+
+def _finite(x: Any) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+AVALANCHE_DTYPE = np.dtype(
+    [("gamma", "f8"), ("events", "i8"), ("sites", "i8"), ("dsig", "f8"), ("dn", "f8")]
+)
+COUNTERS = ("triggers", "steps", "events", "fft_steps", "sparse_steps")
+
+
+@dataclass
+class Result:
+    """Reduced observables of one finished sample (DESIGN.md section 2).
+
+    dsig_max: largest avalanche stress drop Delta_sigma = (sum of the avalanche's increments) / N.
+    dn_max: largest jump of n over one AQS step (one trigger and its avalanche).
+    n: max over all lines (2D rows/columns; 3D x-, y-, z-planes) of the fraction of sites yielded at least once.
+    counters: triggers, steps (avalanche steps, the trigger's own included), events (site yields),
+    fft_steps, sparse_steps.
+    residual_mean_stress: |mean(sigma) - (mean(sigma_0) + gamma - sum(d)/N)| at the end.
+    residual_line_means: max drift of the row/column (2D), x-/y-plane (3D) mean differences.
+    snapshot_counts: (S, L, ..., L) int32 per-site plastic-event counts at `snapshot_gamma`, if asked.
+    avalanches: AVALANCHE_DTYPE records, if asked.
+    """
+
+    gamma: np.ndarray
+    sigma: np.ndarray
+    n: np.ndarray
+    dsig_max: float
+    gamma_at_dsig_max: float
+    dn_max: float
+    gamma_at_dn_max: float
+    counters: dict[str, int]
+    wall_s: float
+    cpu_s: float
+    residual_mean_stress: float
+    residual_line_means: float
+    fft_switch: int = 0
+    snapshot_gamma: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    snapshot_counts: np.ndarray | None = None
+    avalanches: np.ndarray | None = None
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """A JSON-serializable dict (arrays as lists)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                v = {k: v[k].tolist() for k in v.dtype.names} if v.dtype.names else v.tolist()
+            out[f.name] = v
+        return out

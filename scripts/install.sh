@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# Installs everything hpcepm needs into ./.venv, idempotently.
+#   - system MPI + parallel HDF5: Debian packages when missing (as root), or the loaded cluster modules
+#     when HPCEPM_SYSTEM_DEPS=modules (then set HDF5_DIR to the parallel HDF5 prefix and have mpicc on PATH);
+#   - mpi4py and h5py are built from source against that MPI/HDF5; the built wheels are cached outside
+#     the clone ($HPCEPM_WHEEL_CACHE, default ~/.cache/hpcepm/wheels) so fresh clones reuse them.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+PYTHON=${PYTHON:-python3}
+CACHE=${HPCEPM_WHEEL_CACHE:-$HOME/.cache/hpcepm/wheels}
+DEPS=${HPCEPM_SYSTEM_DEPS:-apt}
+H5PY_VERSION=${H5PY_VERSION:-3.15.1}
+MPI4PY_VERSION=${MPI4PY_VERSION:-4.1.2}
+log() { echo "[install] $*" >&2; }
+
+if [ "$DEPS" = apt ]; then
+  HDF5_DIR=${HDF5_DIR:-/usr/lib/x86_64-linux-gnu/hdf5/openmpi}
+  need=()
+  command -v mpirun >/dev/null 2>&1 || need+=(openmpi-bin)
+  command -v mpicc >/dev/null 2>&1 || need+=(libopenmpi-dev)
+  [ -e "$HDF5_DIR/include/hdf5.h" ] || need+=(libhdf5-openmpi-dev)
+  command -v pkg-config >/dev/null 2>&1 || need+=(pkg-config)
+  if [ ${#need[@]} -gt 0 ]; then
+    log "apt-get install ${need[*]}"
+    if [ "$(id -u)" != 0 ]; then echo "install: need root to apt-get install ${need[*]}" >&2; exit 2; fi
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq
+    apt-get install -y -qq "${need[@]}" >/dev/null
+  fi
+else
+  : "${HDF5_DIR:?set HDF5_DIR to the parallel HDF5 install prefix (module show hdf5)}"
+  command -v mpicc >/dev/null || { echo "install: mpicc not on PATH (load your MPI module)" >&2; exit 2; }
+fi
+
+stamp="$VENV/.hpcepm-installed"
+want="$(cat pyproject.toml scripts/install.sh | sha256sum | cut -c1-16)-$H5PY_VERSION-$MPI4PY_VERSION"
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$VENV/bin/python" -c 'import h5py, sys; sys.exit(0 if h5py.get_config().mpi else 1)' 2>/dev/null; then
+  log "up to date ($VENV)"; exit 0
+fi
+
+[ -x "$VENV/bin/python" ] || { log "creating $VENV"; "$PYTHON" -m venv "$VENV"; }
+PIP="$VENV/bin/python -m pip"
+$PIP install -q --upgrade pip 'setuptools>=77' wheel 'cython>=3' pkgconfig numpy
+
+mkdir -p "$CACHE"
+abi="$($VENV/bin/python -c 'import sys;print(f"cp{sys.version_info[0]}{sys.version_info[1]}")')"
+mpitag="$(mpicc --showme:version 2>/dev/null | tr -cd '[:alnum:].' | cut -c1-40 || echo mpi)"
+tagdir="$CACHE/$abi-$mpitag-$(echo "$HDF5_DIR" | sha256sum | cut -c1-8)"
+mkdir -p "$tagdir"
+if ! ls "$tagdir"/mpi4py-"$MPI4PY_VERSION"-*.whl >/dev/null 2>&1; then
+  log "building mpi4py $MPI4PY_VERSION against $(command -v mpicc)"
+  CC=mpicc $PIP wheel -q --no-deps --no-binary=mpi4py -w "$tagdir" "mpi4py==$MPI4PY_VERSION"
+fi
+$PIP install -q --no-deps "$tagdir"/mpi4py-"$MPI4PY_VERSION"-*.whl
+if ! ls "$tagdir"/h5py-"$H5PY_VERSION"-*.whl >/dev/null 2>&1; then
+  log "building h5py $H5PY_VERSION against parallel HDF5 in $HDF5_DIR (a few minutes, once)"
+  CC=mpicc HDF5_MPI=ON HDF5_DIR="$HDF5_DIR" $PIP wheel -q --no-deps --no-binary=h5py --no-build-isolation \
+    -w "$tagdir" "h5py==$H5PY_VERSION"
+fi
+$PIP install -q --no-deps "$tagdir"/h5py-"$H5PY_VERSION"-*.whl
+$PIP install -q -e ".[analysis,test]"
+"$VENV/bin/python" -c 'import h5py, mpi4py; assert h5py.get_config().mpi, "h5py built without MPI"; print("[install] h5py", h5py.__version__, "HDF5", h5py.version.hdf5_version, "mpi4py", mpi4py.__version__)'
+echo "$want" > "$stamp"
