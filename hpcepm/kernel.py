@@ -104,7 +104,7 @@ def make_kernel(dim: int, L: int) -> Kernel:
     C = -total / (N - 1)
     ghat = ge / C
     ghat.flat[0] = -1.0
-    g = np.fft.irfftn(ghat, s=(L,) * dim)
+    g = np.fft.irfftn(ghat, s=(L,) * dim, axes=tuple(range(dim)))
     ghat.setflags(write=False)
     g.setflags(write=False)
     return Kernel(dim=dim, L=L, C=C, ghat=ghat, g=g)
