@@ -27,7 +27,7 @@ demo: install
 	@echo "report: report/report.md"
 
 lint: install
-	$(BIN)/ruff check hpcepm tests benchmarks
+	$(BIN)/ruff check hpcepm tests
 
 bench: install
 	$(BIN)/python -m hpcepm.bench

@@ -1,0 +1,79 @@
+"""`hpcepm-analyze results.h5 [more.h5 ...] --out report/`: exit 0 on success, 2 on bad input.
+
+Bad input (missing or non-hpcepm file, newer format version, files of different jobs, invalid options)
+gets one clear line on stderr and exit code 2; nothing is written in that case.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .reader import ResultFileError, read_results
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse exits 2 already; keep its message on one line
+        self.print_usage(sys.stderr)
+        print(f"hpcepm-analyze: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="hpcepm-analyze", description="Ensemble statistics, finite-size scaling, error against "
+                "run time, figures and a report from hpcepm result files (several files of one job combine).")
+    p.add_argument("files", nargs="+", help="result files (HDF5, docs/FORMAT.md) of one job")
+    p.add_argument("--out", default="report", help="output directory (default: report)")
+    p.add_argument("--target-error", type=float, default=0.05,
+                   help="target relative error of chi_dis(dn_max) per point, for the CPU-time projection")
+    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap replicates (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    p.add_argument("--plateau-fraction", type=float, default=0.2,
+                   help="fraction of the strain grid at its end that defines the late plateau (default 0.2)")
+    p.add_argument("--overshoot-z", type=float, default=3.0,
+                   help="an overshoot must exceed the plateau by this many standard errors (default 3)")
+    p.add_argument("--no-figures", action="store_true", help="write the tables only")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    # Imported here: the reader's errors must not wait for matplotlib/scipy to load.
+    from .pipeline import Options, analyze
+
+    try:
+        opt = Options(bootstrap=args.bootstrap, seed=args.seed, target_error=args.target_error,
+                      plateau_fraction=args.plateau_fraction, overshoot_z=args.overshoot_z)
+    except ValueError as e:
+        print(f"hpcepm-analyze: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        campaign = read_results(args.files)
+    except ResultFileError as e:
+        print(f"hpcepm-analyze: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        print(f"hpcepm-analyze: error: --out {out} exists and is not a directory", file=sys.stderr)
+        return 2
+    from .report import summary, write_report
+
+    a = analyze(campaign, opt)
+    figures, skipped = ([], ["all (--no-figures)"]) if args.no_figures else _figures(a, out)
+    s = summary(a, figures, skipped)
+    write_report(s, out)
+    done, total = s["tasks"]["done"], s["tasks"]["total"]
+    print(f"hpcepm-analyze: {done}/{total} tasks done, {len(s['points'])} points "
+          f"({len(s['incomplete_points'])} incomplete), {len(figures)} figures -> {out / 'report.md'}")
+    return 0
+
+
+def _figures(a, out: Path) -> tuple[list[str], list[str]]:
+    from .figures import all_figures
+
+    return all_figures(a, out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

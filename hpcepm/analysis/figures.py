@@ -1,0 +1,306 @@
+"""PNG figures (matplotlib Agg, no pyplot state): every figure is FIG_INCHES at FIG_DPI, i.e. 800 x 600 px.
+
+Each `fig_*` function writes one file and returns its name, or returns None when the data do not allow
+it (the caller records why). Error bars: standard errors for means, bootstrap for chi_dis and fits.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import numpy as np  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from .pipeline import Analysis, DimResult  # noqa: E402
+
+FIG_INCHES = (8.0, 6.0)
+FIG_DPI = 100
+FIG_PIXELS = (800, 600)
+_LABEL = {"dn_max": r"$\Delta n_{\max}$", "dsig_max": r"$\Delta\sigma_{\max}$"}
+
+
+def _figure(nrows: int = 1, ncols: int = 1):
+    fig = Figure(figsize=FIG_INCHES, dpi=FIG_DPI)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, squeeze=False)
+    return fig, axes
+
+
+def _save(fig: Figure, out: Path, name: str) -> str:
+    fig.tight_layout()
+    # No bbox_inches='tight': the pixel size must stay FIG_PIXELS. No metadata: bitwise-stable files.
+    fig.savefig(out / name, dpi=FIG_DPI, format="png", metadata={"Software": None})
+    return name
+
+
+def _log_axes(ax, xs, ys) -> None:
+    """Log scales where the axis has positive finite data (matplotlib refuses log axes without any)."""
+    for vals, setter in ((xs, ax.set_xscale), (ys, ax.set_yscale)):
+        v = np.asarray(vals, dtype=float).ravel()
+        if np.any(np.isfinite(v) & (v > 0)):
+            setter("log")
+
+
+def _xs(pts) -> np.ndarray:
+    return np.array([p.x for p in pts])
+
+
+def fig_order_parameters(a: Analysis, dr: DimResult, out: Path) -> str | None:
+    fig, ax = _figure(1, 2)
+    for j, name in enumerate(("dn_max", "dsig_max")):
+        for lr in dr.Ls:
+            pts = [p for p in lr.points if p.n_done >= 1]
+            ax[0, j].errorbar(_xs(pts), [p.obs[name].mean for p in pts], yerr=[p.obs[name].se for p in pts],
+                              marker="o", ms=3, capsize=2, label=f"L={lr.L}")
+        ax[0, j].set_xlabel(a.control)
+        ax[0, j].set_ylabel(r"$\langle$" + _LABEL[name] + r"$\rangle$")
+        ax[0, j].legend(fontsize=8)
+    fig.suptitle(f"D={dr.dim}: mean order parameters (error: standard error)")
+    return _save(fig, out, f"order_parameters_D{dr.dim}.png")
+
+
+def fig_chi(a: Analysis, dr: DimResult, out: Path) -> str | None:
+    fig, ax = _figure(1, 2)
+    for j, name in enumerate(("dn_max", "dsig_max")):
+        for k, lr in enumerate(dr.Ls):
+            pts = [p for p in lr.points if p.n_done >= 2]
+            col = f"C{k % 10}"
+            chi, err = [p.obs[name].chi for p in pts], [p.obs[name].chi_err for p in pts]
+            ax[0, j].errorbar(_xs(pts), chi, yerr=err, marker="o", ms=3, capsize=2, color=col,
+                              label=f"L={lr.L}")
+            xc = lr.peaks[name].peak.x_c
+            if math.isfinite(xc):
+                ax[0, j].axvline(xc, color=col, lw=0.8, ls="--")
+        ax[0, j].set_xlabel(a.control)
+        ax[0, j].set_ylabel(r"$\chi_{dis} = N\,\mathrm{Var}$(" + _LABEL[name] + ")")
+        ax[0, j].legend(fontsize=8)
+    fig.suptitle(f"D={dr.dim}: disconnected susceptibility (bootstrap errors; dashed: peak position)")
+    return _save(fig, out, f"chi_dis_D{dr.dim}.png")
+
+
+def fig_peak_fwhm(a: Analysis, dr: DimResult, out: Path) -> str | None:
+    N = np.array([lr.N for lr in dr.Ls], dtype=float)
+    heights = [lr.peaks[n].peak.height for lr in dr.Ls for n in ("dn_max", "dsig_max")]
+    if not np.any(np.isfinite(heights)):
+        return None
+    fig, ax = _figure(1, 2)
+    for j, (what, fits) in enumerate((("peak height", dr.peak_fit), ("FWHM", dr.fwhm_fit))):
+        ys = []
+        for k, name in enumerate(("dn_max", "dsig_max")):
+            ps = [lr.peaks[name] for lr in dr.Ls]
+            y = [p.peak.height if what == "peak height" else p.peak.fwhm for p in ps]
+            e = [p.height_err if what == "peak height" else p.fwhm_err for p in ps]
+            ys += y
+            ax[0, j].errorbar(N, y, yerr=e, marker="os"[k], ls="none", capsize=2, label=_LABEL[name])
+            f = fits[name]
+            if f.ok:
+                nn = np.geomspace(N.min(), N.max(), 50)
+                s, ds = f.params["s"], f.errors["s"]
+                lab = f"fit N^({s:.3f} ± {ds:.3f})"
+                ax[0, j].plot(nn, f.params["A"] * nn**s, f"C{k}-", lw=0.8, label=lab)
+        _log_axes(ax[0, j], N, ys)
+        ax[0, j].set_xlabel(f"N = L^{dr.dim}")
+        ax[0, j].set_ylabel(what + r" of $\chi_{dis}$")
+        ax[0, j].legend(fontsize=8)
+    fig.suptitle(f"D={dr.dim}: peak ~ N^a, FWHM ~ N^-c")
+    return _save(fig, out, f"peak_fwhm_D{dr.dim}.png")
+
+
+def fig_collapse(a: Analysis, dr: DimResult, out: Path, name: str = "dn_max") -> str | None:
+    col = dr.collapse[name]
+    if col.reason:
+        return None
+    fig, ax = _figure()
+    for lr in dr.Ls:
+        xc = lr.peaks[name].peak.x_c
+        if not math.isfinite(xc):
+            continue
+        pts = [p for p in lr.points if p.n_done >= 2]
+        x = _xs(pts)
+        X = (x - xc) / x * lr.N**col.c
+        sc = lr.N ** (-col.a)
+        ax[0, 0].errorbar(X, np.array([p.obs[name].chi for p in pts]) * sc,
+                          yerr=np.array([p.obs[name].chi_err for p in pts]) * sc,
+                          marker="o", ms=3, capsize=2, label=f"L={lr.L}")
+    D = dr.dim
+    nu = 1.0 / (D * col.c) if col.c else float("nan")
+    dnu = col.c_err / (D * col.c**2)
+    txt = (f"a = {col.a:.3f} ± {col.a_err:.3f}  (gammabar/nu = D a = {D * col.a:.3f} ± {D * col.a_err:.3f})\n"
+           f"c = {col.c:.3f} ± {col.c_err:.3f}  (nu = 1/(D c) = {nu:.3f} ± {dnu:.3f})\n"
+           f"quality Q = {col.quality:.2f} over {col.terms} terms")
+    ax[0, 0].text(0.02, 0.98, txt, transform=ax[0, 0].transAxes, va="top", fontsize=9, family="monospace")
+    ax[0, 0].set_xlabel(f"r N^c,  r = ({a.control} - {a.control}_c(L)) / {a.control}")
+    ax[0, 0].set_ylabel(r"$\chi_{dis}\,N^{-a}$ of " + _LABEL[name])
+    ax[0, 0].legend(fontsize=8, loc="upper right")
+    fig.suptitle(f"D={D}: scaling collapse")
+    return _save(fig, out, f"collapse_D{D}.png")
+
+
+def fig_rc_ro(a: Analysis, dr: DimResult, out: Path, name: str = "dn_max") -> str | None:
+    N = np.array([lr.N for lr in dr.Ls], dtype=float)
+    xc = np.array([lr.peaks[name].peak.x_c for lr in dr.Ls])
+    dxc = np.array([lr.peaks[name].x_c_err for lr in dr.Ls])
+    xo = np.array([lr.onset.x_o for lr in dr.Ls])
+    xu = np.array([lr.onset.x_upper for lr in dr.Ls])
+    if not (np.isfinite(xc).any() or np.isfinite(xo).any()):
+        return None
+    fig, ax = _figure()
+    c = a.control
+    ax[0, 0].errorbar(N, xc, yerr=dxc, marker="o", ls="none", capsize=3, label=f"{c}_c(L) (peak of chi_dis)")
+    up = np.where(np.isfinite(xu), xu - xo, 0.0)
+    ax[0, 0].errorbar(N, xo, yerr=[np.zeros_like(up), up], marker="s", ls="none", capsize=3,
+                      label=f"{c}_o(L) (overshoot onset; bar: next {c})")
+    f = dr.rc_fit[name]
+    if f.ok:
+        nn = np.geomspace(N.min(), N.max() * 4, 80)
+        p, e = f.params, f.errors
+        lab = f"{c}_c,inf = {p['x_inf']:.4f} ± {e['x_inf']:.4f}, b = {p['b']:.3f} ± {e['b']:.3f}"
+        ax[0, 0].plot(nn, p["x_inf"] - p["A"] * nn ** (-p["b"]), "k-", lw=0.8, label=lab)
+        ax[0, 0].axhline(p["x_inf"], color="k", ls=":", lw=0.8)
+    _log_axes(ax[0, 0], N, [])
+    ax[0, 0].set_xlabel(f"N = L^{dr.dim}")
+    ax[0, 0].set_ylabel(c)
+    ax[0, 0].legend(fontsize=8)
+    fig.suptitle(f"D={dr.dim}: {c}_c(N) = {c}_c,inf - A N^-b and {c}_o(N)")
+    return _save(fig, out, f"rc_ro_D{dr.dim}.png")
+
+
+def fig_stress_strain(a: Analysis, dr: DimResult, out: Path) -> str | None:
+    lr = dr.Ls[-1]
+    pts = [p for p in lr.points if p.n_done >= 1]
+    if not pts:
+        return None
+    xs = _xs(pts)
+    centre = lr.onset.x_o if math.isfinite(lr.onset.x_o) else xs[len(xs) // 2]
+    j = int(np.argmin(np.abs(xs - centre)))
+    sel = pts[max(0, j - 2) : j + 4]
+    g = a.campaign.gamma
+    fig, ax = _figure()
+    for k, p in enumerate(sel):
+        ov = lr.overshoots[lr.points.index(p)]
+        lab = f"{a.control}={p.x:.4g}" + (" (overshoot)" if ov.overshoots else "")
+        ax[0, 0].plot(g, p.mean_sigma, color=f"C{k}", label=lab)
+        lo, hi = p.mean_sigma - p.se_sigma, p.mean_sigma + p.se_sigma
+        ax[0, 0].fill_between(g, lo, hi, color=f"C{k}", alpha=0.3)
+    ax[0, 0].set_xlabel(r"$\gamma$")
+    ax[0, 0].set_ylabel(r"$\langle\sigma\rangle(\gamma)$ ± standard error")
+    ax[0, 0].legend(fontsize=8)
+    fig.suptitle(f"D={dr.dim}, L={lr.L}: mean stress-strain curves near the overshoot onset")
+    return _save(fig, out, f"stress_strain_D{dr.dim}.png")
+
+
+def fig_single_samples(a: Analysis, dr: DimResult, out: Path) -> str | None:
+    lr = dr.Ls[-1]
+    pts = [p for p in lr.points if p.n_done >= 1]
+    if not pts:
+        return None
+    cases = [("brittle", pts[0]), ("ductile", pts[-1])] if len(pts) > 1 else [("only", pts[0])]
+    g = a.campaign.gamma
+    fig, ax = _figure(2, 1)
+    for k, (what, p) in enumerate(cases):
+        row = int(p.rows[0])
+        lab = f"{what}: {a.control}={p.x:.4g}, sample {int(a.campaign.sample[row])}"
+        ax[0, 0].plot(g, a.campaign.sigma[row], color=f"C{k}", label=lab)
+        ax[1, 0].plot(g, a.campaign.n[row], color=f"C{k}", label=lab)
+    ax[0, 0].set_ylabel(r"$\sigma(\gamma)$")
+    ax[1, 0].set_ylabel(r"$n(\gamma)$")
+    ax[1, 0].set_xlabel(r"$\gamma$")
+    ax[0, 0].legend(fontsize=8)
+    fig.suptitle(f"D={dr.dim}, L={lr.L}: single samples")
+    return _save(fig, out, f"single_samples_D{dr.dim}.png")
+
+
+def fig_snapshots(a: Analysis, out: Path) -> list[str]:
+    names = []
+    for s in a.campaign.snapshots:
+        if s.counts.shape[0] == 0 or s.gamma.size == 0:
+            continue
+        img = s.counts[0, -1]
+        where = ""
+        if s.dim == 3:
+            img, where = img[:, :, 0], ", plane z=0"
+        fig, ax = _figure()
+        im = ax[0, 0].imshow(img.T, origin="lower", cmap="viridis", interpolation="nearest")
+        fig.colorbar(im, ax=ax[0, 0], label="plastic events per site")
+        row = int(s.rows[0])
+        c = a.campaign
+        x = 1.0 / c.M[row] if c.variant == "random_thresholds" else c.R[row]
+        ax[0, 0].set_title(f"D={s.dim}, L={s.L}, {a.control}={x:.4g}, sample {int(c.sample[row])}, "
+                           f"gamma={s.gamma[-1]:.4g}{where}")
+        ax[0, 0].set_xlabel("x")
+        ax[0, 0].set_ylabel("y")
+        names.append(_save(fig, out, f"snapshot_D{s.dim}_L{s.L}.png"))
+    return names
+
+
+def fig_error_time(a: Analysis, out: Path) -> str | None:
+    costs = [pc for pc in a.costs if pc.k.size >= 2 and np.all(pc.cpu_k > 0) and np.any(pc.err_k > 0)]
+    if not costs:
+        return None
+    fig, ax = _figure()
+    keys = sorted({(pc.dim, pc.L) for pc in costs})
+    for k, key in enumerate(keys):
+        first = True
+        for pc in costs:
+            if (pc.dim, pc.L) != key:
+                continue
+            ax[0, 0].plot(pc.cpu_k, pc.err_k, color=f"C{k % 10}", lw=0.8, marker=".",
+                          label=f"D={key[0]}, L={key[1]}" if first else None)
+            first = False
+    # One t^-1/2 guide per L, through the median end point of its lines.
+    for k, key in enumerate(keys):
+        ends = [(pc.cpu_k[-1], pc.err_k[-1]) for pc in costs
+                if (pc.dim, pc.L) == key and np.isfinite(pc.err_k[-1]) and pc.err_k[-1] > 0]
+        if not ends:
+            continue
+        t1, e1 = np.median(np.array(ends), axis=0)
+        t0 = min(float(pc.cpu_k[0]) for pc in costs if (pc.dim, pc.L) == key)
+        tt = np.geomspace(t0, t1, 20)
+        ax[0, 0].plot(tt, e1 * np.sqrt(t1 / tt), color=f"C{k % 10}", ls="--", lw=1.5,
+                      label=r"$\propto t^{-1/2}$" if k == 0 else None)
+    ax[0, 0].axhline(a.options.target_error, color="r", ls=":", label=f"target {a.options.target_error:g}")
+    all_t = np.concatenate([pc.cpu_k for pc in costs])
+    _log_axes(ax[0, 0], all_t, np.concatenate([pc.err_k for pc in costs]))
+    ax[0, 0].set_xlabel("CPU seconds of the first k samples")
+    ax[0, 0].set_ylabel(r"relative error of $\chi_{dis}(\Delta n_{\max})$")
+    ax[0, 0].legend(fontsize=8)
+    fig.suptitle("Statistical error against run time (one line per point)")
+    return _save(fig, out, "error_time.png")
+
+
+def all_figures(a: Analysis, out: Path) -> tuple[list[str], list[str]]:
+    """Write every figure the data allow; returns (file names, reasons for the ones skipped)."""
+    out.mkdir(parents=True, exist_ok=True)
+    made, skipped = [], []
+    for dr in a.dims:
+        for fn in (fig_order_parameters, fig_chi, fig_peak_fwhm, fig_collapse, fig_rc_ro, fig_stress_strain,
+                   fig_single_samples):
+            try:
+                name = fn(a, dr, out)
+            except Exception as e:  # noqa: BLE001 - a figure that cannot be drawn must not lose the report
+                name = None
+                skipped.append(f"{fn.__name__[4:]} (D={dr.dim}): {type(e).__name__}: {e}")
+                continue
+            if name:
+                made.append(name)
+            else:
+                skipped.append(f"{fn.__name__[4:]} (D={dr.dim}): not enough data")
+    try:
+        made.extend(fig_snapshots(a, out))
+    except Exception as e:  # noqa: BLE001 - as above
+        skipped.append(f"snapshot: {type(e).__name__}: {e}")
+    try:
+        name = fig_error_time(a, out)
+    except Exception as e:  # noqa: BLE001 - as above
+        name = None
+        skipped.append(f"error_time: {type(e).__name__}: {e}")
+    if name:
+        made.append(name)
+    elif not any(t.startswith("error_time") for t in skipped):
+        skipped.append("error_time: no point with 2 subsamples and recorded CPU time")
+    return made, skipped

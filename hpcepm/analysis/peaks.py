@@ -1,0 +1,136 @@
+"""The susceptibility peak of one L: position x_c (R_c(L), or (1/M)_c), height and full width at half maximum.
+
+Rules, on the points (x_j, chi_j) sorted by x:
+
+    j*      = argmax_j chi_j; the peak is bracketed only if 0 < j* < last (else x_c = NaN, with a reason)
+    window  = the contiguous run of points around j* with chi_j >= PEAK_WINDOW * chi_j*, widened to at
+              least j*-1..j*+1
+    x_c     = vertex of the least-squares parabola through the window's points (weights 1/err^2 when
+              errors are given); if that parabola is not concave or its vertex leaves the window: the
+              vertex of the parabola through (x_{j*-1}, x_{j*}, x_{j*+1})
+    height  = the parabola's value at x_c
+    FWHM    = x_right - x_left, where x_left (x_right) is the linearly interpolated crossing of
+              height / 2 between the first point below height/2 left (right) of j* and its neighbour
+              towards the peak; NaN, with a reason, if chi never falls below height/2 on that side.
+Errors: standard deviation (ddof=1) of the same quantities over the bootstrap replicates of chi.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+PEAK_WINDOW = 0.8  # chi / chi_max above which points enter the local parabola fit
+
+
+@dataclass
+class Peak:
+    x_c: float
+    height: float
+    fwhm: float
+    x_left: float
+    x_right: float
+    reason: str  # empty when everything is defined
+
+
+def parabola_vertex(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Vertex (x_v, y_v) of the parabola through three points; the middle point if they are collinear."""
+    (x0, x1, x2), (y0, y1, y2) = np.asarray(x, float), np.asarray(y, float)
+    # Newton form y = y0 + d01 (t - x0) + a (t - x0)(t - x1): stable for unevenly spaced x.
+    d01 = (y1 - y0) / (x1 - x0)
+    d12 = (y2 - y1) / (x2 - x1)
+    a = (d12 - d01) / (x2 - x0)
+    if a == 0.0 or not math.isfinite(a):
+        return float(x1), float(y1)
+    b = d01 - a * (x0 + x1)  # y = a t^2 + b t + c
+    xv = -b / (2.0 * a)
+    yv = y1 + (xv - x1) * (d01 + a * (xv - x0))
+    return float(xv), float(yv)
+
+
+def _crossing(x: np.ndarray, y: np.ndarray, j: int, h: float, step: int) -> float:
+    i = j
+    while 0 <= i + step < x.size:
+        i += step
+        if y[i] < h:
+            k = i - step  # the neighbour towards the peak, still >= h
+            t = (y[k] - h) / (y[k] - y[i])
+            return float(x[k] + t * (x[i] - x[k]))
+    return float("nan")
+
+
+def _local_vertex(x: np.ndarray, y: np.ndarray, w: np.ndarray, j: int) -> tuple[float, float]:
+    lo, hi = j, j
+    while lo > 0 and y[lo - 1] >= PEAK_WINDOW * y[j]:
+        lo -= 1
+    while hi < x.size - 1 and y[hi + 1] >= PEAK_WINDOW * y[j]:
+        hi += 1
+    lo, hi = min(lo, j - 1), max(hi, j + 1)
+    if hi - lo >= 3:
+        xs, ys, ws = x[lo : hi + 1], y[lo : hi + 1], w[lo : hi + 1]
+        # Centre and scale x so the normal equations stay well conditioned.
+        x0, sx = xs.mean(), np.ptp(xs)
+        t = (xs - x0) / sx
+        A = np.stack([t**2, t, np.ones_like(t)], axis=1) * np.sqrt(ws)[:, None]
+        (a, b, c), *_ = np.linalg.lstsq(A, ys * np.sqrt(ws), rcond=None)
+        if a < 0:
+            tv = -b / (2 * a)
+            xv = x0 + sx * tv
+            if xs[0] <= xv <= xs[-1]:
+                return float(xv), float(c - b * b / (4 * a))
+    return parabola_vertex(x[j - 1 : j + 2], y[j - 1 : j + 2])
+
+
+def find_peak(x: np.ndarray, y: np.ndarray, err: np.ndarray | None = None) -> Peak:
+    """Peak of y(x) by the rules of the module docstring. x must be increasing; NaN y values are dropped."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    w = np.ones_like(y) if err is None else 1.0 / np.asarray(err, dtype=np.float64) ** 2
+    ok = np.isfinite(y) & np.isfinite(x) & np.isfinite(w) & (w > 0)
+    x, y, w = x[ok], y[ok], w[ok]
+    nan = float("nan")
+    if x.size < 3:
+        return Peak(nan, nan, nan, nan, nan, f"only {x.size} point(s) with a chi_dis value, need 3")
+    j = int(np.argmax(y))
+    if j == 0 or j == x.size - 1:
+        side = "smallest" if j == 0 else "largest"
+        return Peak(nan, float(y[j]), nan, nan, nan, f"maximum at the {side} x scanned: peak not bracketed")
+    xc, h = _local_vertex(x, y, w, j)
+    left = _crossing(x, y, j, h / 2.0, -1)
+    right = _crossing(x, y, j, h / 2.0, +1)
+    reasons = []
+    if math.isnan(left):
+        reasons.append("chi_dis stays above half maximum on the small-x side")
+    if math.isnan(right):
+        reasons.append("chi_dis stays above half maximum on the large-x side")
+    return Peak(xc, h, right - left, left, right, "; ".join(reasons))
+
+
+@dataclass
+class PeakStats:
+    peak: Peak
+    x_c_err: float
+    height_err: float
+    fwhm_err: float
+    boot_x_c: np.ndarray  # (B,) replicate positions (NaN where a replicate's peak is not bracketed)
+    boot_height: np.ndarray
+    boot_fwhm: np.ndarray
+
+
+def _std(v: np.ndarray) -> float:
+    v = v[np.isfinite(v)]
+    return float(np.std(v, ddof=1)) if v.size >= 2 else float("nan")
+
+
+def peak_with_errors(x: np.ndarray, chi: np.ndarray, chi_boot: np.ndarray,
+                     err: np.ndarray | None = None) -> PeakStats:
+    """find_peak on chi(x) and on each bootstrap replicate chi_boot (B, len(x)); errors = replicate std.
+    The replicates use the same fit weights (err) as the central estimate."""
+    p = find_peak(x, chi, err)
+    reps = [find_peak(x, chi_boot[b], err) for b in range(chi_boot.shape[0])]
+    bx = np.array([r.x_c for r in reps])
+    bh = np.array([r.height for r in reps])
+    bf = np.array([r.fwhm for r in reps])
+    return PeakStats(p, _std(bx), _std(bh), _std(bf), bx, bh, bf)

@@ -1,0 +1,152 @@
+"""The analysis chain on one Campaign: points -> per-L peaks and overshoot -> fits across L -> cost."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .cost import LCost, PointCost, per_L_cost, point_cost
+from .overshoot import DEFAULT_Z, Overshoot, OvershootOnset, overshoot, overshoot_onset
+from .peaks import PeakStats, peak_with_errors
+from .reader import Campaign
+from .scaling import Collapse, Curve, Fit, collapse, powerlaw_fit, rc_fit
+from .stats import OBSERVABLES, Point, control_name, point_table
+
+COLLAPSE_BOOT_MAX = 50  # bootstrap replicates re-optimized for the collapse errors (cost ~ 20 ms each)
+COST_BOOT_MAX = 200  # bootstrap replicates per subsample of the error-vs-time curves
+
+
+@dataclass
+class Options:
+    bootstrap: int = 1000
+    seed: int = 0
+    target_error: float = 0.05
+    plateau_fraction: float = 0.2
+    overshoot_z: float = DEFAULT_Z
+
+    def __post_init__(self) -> None:
+        if isinstance(self.bootstrap, bool) or int(self.bootstrap) != self.bootstrap or self.bootstrap < 2:
+            raise ValueError(f"bootstrap must be an integer >= 2, got {self.bootstrap!r}")
+        if isinstance(self.seed, bool) or int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if not (math.isfinite(self.target_error) and self.target_error > 0):
+            raise ValueError(f"target_error must be a finite number > 0, got {self.target_error!r}")
+        if not 0.0 < self.plateau_fraction < 1.0:
+            raise ValueError(f"plateau_fraction must be in (0, 1), got {self.plateau_fraction!r}")
+        if not (math.isfinite(self.overshoot_z) and self.overshoot_z >= 0):
+            raise ValueError(f"overshoot_z must be a finite number >= 0, got {self.overshoot_z!r}")
+
+
+@dataclass
+class LResult:
+    """Per (D, L): the peak of chi_dis for each observable and the overshoot onset."""
+
+    dim: int
+    L: int
+    N: int
+    points: list[Point] = field(repr=False)
+    peaks: dict[str, PeakStats] = field(repr=False)
+    overshoots: list[Overshoot] = field(repr=False)
+    onset: OvershootOnset = field(repr=False)
+
+
+@dataclass
+class DimResult:
+    """Across L at one D, for each observable: fits and collapse; plus the x_c(N) fit."""
+
+    dim: int
+    Ls: list[LResult] = field(repr=False)
+    peak_fit: dict[str, Fit] = field(repr=False)
+    fwhm_fit: dict[str, Fit] = field(repr=False)
+    rc_fit: dict[str, Fit] = field(repr=False)
+    collapse: dict[str, Collapse] = field(repr=False)
+
+
+@dataclass
+class Analysis:
+    campaign: Campaign = field(repr=False)
+    options: Options
+    control: str
+    points: list[Point] = field(repr=False)
+    dims: list[DimResult] = field(repr=False)
+    costs: list[PointCost] = field(repr=False)
+    L_costs: list[LCost] = field(repr=False)
+    notes: list[str] = field(default_factory=list)
+
+
+def _per_L(c: Campaign, points: list[Point], opt: Options) -> LResult:
+    p0 = points[0]
+    with_data = [p for p in points if p.n_done >= 2]
+    x = np.array([p.x for p in with_data])
+    peaks = {}
+    for name in OBSERVABLES:
+        chi = np.array([p.obs[name].chi for p in with_data])
+        boot = np.stack([p.obs[name].chi_boot for p in with_data], axis=1) if with_data else np.zeros((0, 0))
+        err = np.array([p.obs[name].chi_err for p in with_data])
+        peaks[name] = peak_with_errors(x, chi, boot, err)
+    ovs = [overshoot(c.sigma[p.rows], opt.plateau_fraction, opt.overshoot_z) for p in points]
+    onset = overshoot_onset(np.array([p.x for p in points]), np.array([o.overshoots for o in ovs]),
+                            np.array([not o.reason for o in ovs]))
+    return LResult(p0.dim, p0.L, p0.N, points, peaks, ovs, onset)
+
+
+def _boot_curves(Ls: list[LResult], name: str, nboot: int) -> list[list[Curve]]:
+    out = []
+    for b in range(nboot):
+        curves = []
+        for lr in Ls:
+            pts = [p for p in lr.points if p.n_done >= 2]
+            if not pts:  # an L with no data yet (partial file) takes no part in the collapse
+                continue
+            chi_b = np.array([p.obs[name].chi_boot[b] for p in pts])
+            err = np.array([p.obs[name].chi_err for p in pts])
+            bx = lr.peaks[name].boot_x_c
+            xc = bx[b] if b < bx.size else float("nan")
+            if not math.isfinite(xc):
+                xc = lr.peaks[name].peak.x_c
+            curves.append(Curve(lr.N, np.array([p.x for p in pts]), chi_b, err, xc))
+        out.append(curves)
+    return out
+
+
+def _per_dim(Ls: list[LResult], opt: Options) -> DimResult:
+    N = np.array([lr.N for lr in Ls], dtype=float)
+    peak_fit, fwhm_fit, rcf, col = {}, {}, {}, {}
+    for name in OBSERVABLES:
+        pk = [lr.peaks[name] for lr in Ls]
+        height, height_err = np.array([p.peak.height for p in pk]), np.array([p.height_err for p in pk])
+        # An unbracketed peak's height is only a lower bound: keep it out of the fit.
+        height = np.where(np.isfinite([p.peak.x_c for p in pk]), height, np.nan)
+        peak_fit[name] = powerlaw_fit(N, height, height_err)
+        fwhm, fwhm_err = np.array([p.peak.fwhm for p in pk]), np.array([p.fwhm_err for p in pk])
+        fwhm_fit[name] = powerlaw_fit(N, fwhm, fwhm_err)
+        rcf[name] = rc_fit(N, np.array([p.peak.x_c for p in pk]), np.array([p.x_c_err for p in pk]))
+        curves = []
+        for lr in Ls:
+            pts = [p for p in lr.points if p.n_done >= 2]
+            curves.append(Curve(lr.N, np.array([p.x for p in pts]), np.array([p.obs[name].chi for p in pts]),
+                                np.array([p.obs[name].chi_err for p in pts]), lr.peaks[name].peak.x_c))
+        start = (peak_fit[name].params["s"], -fwhm_fit[name].params["s"])
+        nboot = min(opt.bootstrap, COLLAPSE_BOOT_MAX)
+        col[name] = collapse(curves, start, _boot_curves(Ls, name, nboot))
+    return DimResult(Ls[0].dim, Ls, peak_fit, fwhm_fit, rcf, col)
+
+
+def analyze(c: Campaign, opt: Options | None = None) -> Analysis:
+    """Run every step; steps that cannot be done carry a reason instead of raising."""
+    opt = opt or Options()
+    points = point_table(c, opt.bootstrap, opt.seed)
+    dims = []
+    for d in sorted({p.dim for p in points}):
+        Ls = [_per_L(c, [p for p in points if p.dim == d and p.L == L], opt)
+              for L in sorted({p.L for p in points if p.dim == d})]
+        dims.append(_per_dim(Ls, opt))
+    nb = min(opt.bootstrap, COST_BOOT_MAX)
+    costs = [point_cost(c, p, opt.target_error, nb, opt.seed) for p in points if p.n_done >= 2]
+    a = Analysis(c, opt, control_name(c.variant), points, dims, costs, per_L_cost(costs))
+    a.notes.extend(c.warnings)
+    if c.duplicates:
+        a.notes.append(f"{c.duplicates} task(s) done in more than one file: the first file's row is used")
+    return a

@@ -1,0 +1,209 @@
+"""Finite-size scaling across L: power laws in N = L^D, the fit of x_c(N), and the collapse of chi_dis.
+
+Exponents (paper: chi_peak ~ L^(gammabar/nu), FWHM ~ L^(-1/nu)); with N = L^D:
+
+    chi_peak ~ N^a      ->  gammabar/nu = D a
+    FWHM     ~ N^(-c)   ->  1/nu = D c,   nu = 1 / (D c),   err(nu) = err(c) / (D c^2)
+    x_c(N) = x_c_inf - A N^(-b)                         (R_c(N) = R_c_inf - a N^-b of DESIGN.md)
+
+Collapse: r = (x - x_c(L)) / x with x_c(L) the per-L peak position; scaled variables X = r N^c,
+Y = chi_dis N^(-a), dY = err(chi_dis) N^(-a). Quality (Houdayer-Hartmann style) Q(a, c) = mean over
+every point (i, j) of curve i lying inside the X range of another curve k of
+(Y_ij - Y_k(X_ij))^2 / (dY_ij^2 + dY_k(X_ij)^2), with Y_k and dY_k linearly interpolated; Q ~ 1 for a
+collapse within errors. (a, c) minimize Q (Nelder-Mead from the power-law fit values); their errors are
+the standard deviation of the minimizers over bootstrap replicates of chi_dis (and of x_c(L)), times
+sqrt(Q) when Q > 1 (as for chi2/dof below: a collapse worse than its errors has wider exponent errors).
+
+Weighted least squares everywhere; when chi2/dof > 1 the parameter errors are scaled by sqrt(chi2/dof).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import optimize
+
+_MIN_OVERLAP = 3  # terms below which a collapse is not measurable (Q = +inf)
+B_MIN, B_MAX = 0.01, 3.0  # bounds of the shift exponent b in x_c(N) = x_inf - A N^-b
+
+
+@dataclass
+class Fit:
+    params: dict[str, float]
+    errors: dict[str, float]
+    chi2: float
+    dof: int
+    n_points: int
+    reason: str = ""  # why the fit was not done, else empty
+    note: str = ""  # a caveat on a fit that was done (e.g. a parameter at its bound)
+
+    @property
+    def ok(self) -> bool:
+        return not self.reason
+
+
+def _not_done(names: tuple[str, ...], n: int, reason: str) -> Fit:
+    nan = float("nan")
+    return Fit({k: nan for k in names}, {k: nan for k in names}, nan, 0, n, reason)
+
+
+def _usable(x: np.ndarray, y: np.ndarray, dy: np.ndarray, positive: bool) -> np.ndarray:
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(dy) & (dy > 0)
+    if positive:
+        ok &= (y > 0) & (x > 0)
+    return ok
+
+
+def powerlaw_fit(N: np.ndarray, y: np.ndarray, dy: np.ndarray) -> Fit:
+    """Fit y = A N^s by weighted least squares on log y = log A + s log N, sigma(log y) = dy / y."""
+    N, y, dy = (np.asarray(v, dtype=np.float64) for v in (N, y, dy))
+    ok = _usable(N, y, dy, positive=True)
+    n = int(ok.sum())
+    if n < 2 or np.unique(N[ok]).size < 2:
+        return _not_done(("s", "A"), n, f"{n} L value(s) with a finite value and error, need 2")
+    lx, ly, w = np.log(N[ok]), np.log(y[ok]), (y[ok] / dy[ok]) ** 2
+    X = np.stack([np.ones_like(lx), lx], axis=1)
+    cov = np.linalg.inv(X.T @ (w[:, None] * X))
+    beta = cov @ (X.T @ (w * ly))
+    chi2 = float(np.sum(w * (ly - X @ beta) ** 2))
+    dof = n - 2
+    scale = math.sqrt(chi2 / dof) if dof > 0 and chi2 > dof else 1.0
+    err = np.sqrt(np.diag(cov)) * scale
+    A = math.exp(beta[0])
+    return Fit({"s": float(beta[1]), "A": A}, {"s": float(err[1]), "A": A * float(err[0])}, chi2, dof, n)
+
+
+def _rc_model(N: np.ndarray, x_inf: float, A: float, b: float) -> np.ndarray:
+    return x_inf - A * N ** (-b)
+
+
+def rc_fit(N: np.ndarray, xc: np.ndarray, dxc: np.ndarray) -> Fit:
+    """Fit x_c(N) = x_inf - A N^(-b) (three parameters, so at least 3 L values)."""
+    N, xc, dxc = (np.asarray(v, dtype=np.float64) for v in (N, xc, dxc))
+    ok = _usable(N, xc, dxc, positive=False)
+    n = int(ok.sum())
+    names = ("x_inf", "A", "b")
+    if n < 3 or np.unique(N[ok]).size < 3:
+        return _not_done(names, n, f"{n} L value(s) with a finite x_c and error, need 3")
+    Nk, yk, sk = N[ok], xc[ok], dxc[ok]
+    best = None
+    # The model is linear in (x_inf, A) at fixed b: start from the best b on a coarse grid.
+    for b0 in (0.1, 0.25, 0.5, 1.0, 2.0):
+        X = np.stack([np.ones_like(Nk), -(Nk ** (-b0))], axis=1) / sk[:, None]
+        beta, *_ = np.linalg.lstsq(X, yk / sk, rcond=None)
+        r = float(np.sum((X @ beta - yk / sk) ** 2))
+        if best is None or r < best[0]:
+            best = (r, (float(beta[0]), float(beta[1]), b0))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            p, cov = optimize.curve_fit(
+                _rc_model, Nk, yk, p0=best[1], sigma=sk, absolute_sigma=True,
+                bounds=([-np.inf, -np.inf, B_MIN], [np.inf, np.inf, B_MAX]), max_nfev=20000,
+            )
+    except (RuntimeError, ValueError) as e:
+        return _not_done(names, n, f"fit did not converge ({e})")
+    chi2 = float(np.sum(((_rc_model(Nk, *p) - yk) / sk) ** 2))
+    dof = n - 3
+    scale = math.sqrt(chi2 / dof) if dof > 0 and chi2 > dof else 1.0
+    err = np.sqrt(np.abs(np.diag(cov))) * scale
+    note = ""
+    if min(p[2] - B_MIN, B_MAX - p[2]) < 1e-3 * B_MAX:
+        note = f"b reached its bound [{B_MIN}, {B_MAX}]: the data do not constrain the shift exponent"
+    return Fit(dict(zip(names, map(float, p), strict=True)), dict(zip(names, map(float, err), strict=True)),
+               chi2, dof, n, "", note)
+
+
+@dataclass
+class Curve:
+    """chi_dis(x) of one L, x increasing."""
+
+    N: int
+    x: np.ndarray
+    chi: np.ndarray
+    err: np.ndarray
+    x_c: float
+
+
+def collapse_quality(curves: list[Curve], a: float, c: float) -> tuple[float, int]:
+    """(Q, number of terms) of the module docstring; Q = inf with fewer than 3 overlapping terms."""
+    sc = []
+    for cv in curves:
+        r = (cv.x - cv.x_c) / cv.x
+        sc.append((r * cv.N**c, cv.chi * cv.N ** (-a), cv.err * cv.N ** (-a)))
+    total, terms = 0.0, 0
+    for i, (Xi, Yi, dYi) in enumerate(sc):
+        for k, (Xk, Yk, dYk) in enumerate(sc):
+            if i == k or Xk.size < 2:
+                continue
+            inside = (Xi >= Xk[0]) & (Xi <= Xk[-1])
+            if not inside.any():
+                continue
+            yk = np.interp(Xi[inside], Xk, Yk)
+            dyk = np.interp(Xi[inside], Xk, dYk)
+            total += float(np.sum((Yi[inside] - yk) ** 2 / (dYi[inside] ** 2 + dyk**2)))
+            terms += int(inside.sum())
+    if terms < _MIN_OVERLAP:
+        return math.inf, terms
+    return total / terms, terms
+
+
+def _clean(curves: list[Curve]) -> list[Curve]:
+    out = []
+    for cv in curves:
+        ok = np.isfinite(cv.chi) & np.isfinite(cv.err) & (cv.err > 0) & (cv.x > 0)
+        if ok.sum() >= 2 and math.isfinite(cv.x_c):
+            out.append(Curve(cv.N, cv.x[ok], cv.chi[ok], cv.err[ok], cv.x_c))
+    return out
+
+
+def _minimize(curves: list[Curve], start: tuple[float, float]) -> tuple[float, float, float, int]:
+    def f(p: np.ndarray) -> float:
+        q, _ = collapse_quality(curves, float(p[0]), float(p[1]))
+        return q if math.isfinite(q) else 1e30
+
+    res = optimize.minimize(f, np.array(start, dtype=float), method="Nelder-Mead",
+                            options={"xatol": 1e-5, "fatol": 1e-8, "maxiter": 2000})
+    q, terms = collapse_quality(curves, float(res.x[0]), float(res.x[1]))
+    return float(res.x[0]), float(res.x[1]), q, terms
+
+
+@dataclass
+class Collapse:
+    a: float
+    c: float
+    a_err: float
+    c_err: float
+    quality: float
+    terms: int
+    n_curves: int
+    reason: str = ""
+    boot: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
+
+
+def collapse(curves: list[Curve], start: tuple[float, float],
+             boot_curves: list[list[Curve]] | None = None) -> Collapse:
+    """Optimize (a, c); errors from re-optimizing each bootstrap replicate (a list of curve lists)."""
+    cs = _clean(curves)
+    nan = float("nan")
+    if len(cs) < 2:
+        why = f"{len(cs)} L value(s) with a located peak, need 2"
+        return Collapse(nan, nan, nan, nan, nan, 0, len(cs), why)
+    a0, c0 = (v if math.isfinite(v) else d for v, d in zip(start, (1.0, 0.5), strict=True))
+    a, c, q, terms = _minimize(cs, (a0, c0))
+    if not math.isfinite(q):
+        return Collapse(nan, nan, nan, nan, nan, terms, len(cs), "the curves do not overlap in r")
+    boot = []
+    for bc in boot_curves or []:
+        bcs = _clean(bc)
+        if len(bcs) == len(cs):
+            ba, bcc, bq, _ = _minimize(bcs, (a, c))
+            if math.isfinite(bq):
+                boot.append((ba, bcc))
+    bt = np.array(boot, dtype=float).reshape(-1, 2)
+    inflate = math.sqrt(max(1.0, q))
+    a_err, c_err = (inflate * float(np.std(bt[:, j], ddof=1)) if bt.shape[0] >= 2 else nan for j in range(2))
+    return Collapse(a, c, a_err, c_err, q, terms, len(cs), "", bt)

@@ -1,0 +1,156 @@
+"""Per-point ensemble statistics (DESIGN.md section 2). A point is (D, L, R), or (D, L, M) for the
+random_thresholds variant, whose control parameter is then x = 1/M (large 1/M = ductile, like large R).
+
+Conventions, for the n done samples X_1..X_n of X in {dn_max, dsig_max} at a point with N = L^D sites:
+
+    <X>      = (1/n) sum_i X_i
+    Var(X)   = (1/(n-1)) sum_i (X_i - <X>)^2          (unbiased sample variance)
+    SE<X>    = sqrt(Var(X) / n)
+    chi_dis  = N Var(X)
+    err(chi_dis), err(Var): standard deviation (ddof=1) over B bootstrap replicates, each replicate
+             resampling the n samples with replacement. The replicates are drawn from
+             Generator(PCG64(SeedSequence(seed, spawn_key=(D, L, round(key * 1e9), 0)))), key = R or M,
+             so a point's replicates depend on its own samples and the seed only (not on other points).
+Both observables use the same resampled indices (one joint bootstrap per point).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .reader import STATUS_CHECKPOINTED, STATUS_DONE, STATUS_FAILED, STATUS_PENDING, Campaign
+
+OBSERVABLES = ("dn_max", "dsig_max")
+_CHUNK = 256  # bootstrap replicates per block: bounds memory at _CHUNK * n floats
+
+
+def control_name(variant: str) -> str:
+    """Name of the control parameter x: 'R', or '1/M' for random_thresholds."""
+    return "1/M" if variant == "random_thresholds" else "R"
+
+
+def control_value(variant: str, R: float, M: float) -> float:
+    """x = R, or x = 1/M for random_thresholds."""
+    return 1.0 / M if variant == "random_thresholds" else R
+
+
+def bootstrap_rng(seed: int, dim: int, L: int, key: float, purpose: int = 0) -> np.random.Generator:
+    """The seeded generator of one point's bootstrap (purpose 0: statistics, 1: error-vs-time subsamples)."""
+    ss = np.random.SeedSequence(int(seed), spawn_key=(int(dim), int(L), int(round(key * 1e9)), int(purpose)))
+    return np.random.Generator(np.random.PCG64(ss))
+
+
+def bootstrap_variances(values: np.ndarray, B: int, rng: np.random.Generator) -> np.ndarray:
+    """Var (ddof=1) of B bootstrap replicates of each column of values (n, m) -> (B, m); NaN if n < 2."""
+    values = np.asarray(values, dtype=np.float64)
+    n = values.shape[0]
+    out = np.full((B, values.shape[1]), np.nan)
+    if n < 2:
+        return out
+    for b0 in range(0, B, _CHUNK):
+        nb = min(_CHUNK, B - b0)
+        idx = rng.integers(0, n, size=(nb, n))
+        out[b0 : b0 + nb] = np.var(values[idx], axis=1, ddof=1)
+    return out
+
+
+@dataclass
+class ObsStats:
+    n: int
+    mean: float
+    se: float
+    var: float
+    var_err: float
+    chi: float
+    chi_err: float
+    chi_boot: np.ndarray = field(repr=False)  # (B,) bootstrap replicates of chi_dis
+
+
+def obs_stats(x: np.ndarray, N: int, var_boot: np.ndarray) -> ObsStats:
+    """Statistics of one observable from its samples x and bootstrap variance replicates var_boot (B,)."""
+    n = x.size
+    nan = float("nan")
+    mean = float(np.mean(x)) if n else nan
+    var = float(np.var(x, ddof=1)) if n >= 2 else nan
+    se = float(np.sqrt(var / n)) if n >= 2 else nan
+    var_err = float(np.std(var_boot, ddof=1)) if n >= 2 and var_boot.size >= 2 else nan
+    return ObsStats(n, mean, se, var, var_err, N * var, N * var_err, N * var_boot)
+
+
+@dataclass
+class Point:
+    dim: int
+    L: int
+    R: float
+    M: float
+    x: float
+    N: int
+    n_done: int
+    n_pending: int
+    n_failed: int
+    n_checkpointed: int
+    n_total: int
+    cpu_s: float
+    wall_s: float
+    rows: np.ndarray = field(repr=False)  # done rows, in increasing sample index
+    obs: dict[str, ObsStats] = field(repr=False)
+    mean_sigma: np.ndarray = field(repr=False)
+    se_sigma: np.ndarray = field(repr=False)
+    mean_n: np.ndarray = field(repr=False)
+    se_n: np.ndarray = field(repr=False)
+
+    @property
+    def complete(self) -> bool:
+        return self.n_done == self.n_total
+
+
+def mean_curve(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column mean and standard error of (n, K+1) curves, ignoring NaN (rows stopped early)."""
+    K1 = curves.shape[1]
+    if curves.shape[0] == 0:
+        return np.full(K1, np.nan), np.full(K1, np.nan)
+    cnt = np.sum(np.isfinite(curves), axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        m = np.nanmean(curves, axis=0)
+        s = np.nanstd(curves, axis=0, ddof=1) / np.sqrt(cnt)
+    s[cnt < 2] = np.nan
+    return m, s
+
+
+def point_table(c: Campaign, bootstrap: int = 1000, seed: int = 0) -> list[Point]:
+    """One Point per distinct (dim, L, R, M), sorted by (dim, L, x). Points with no done sample are kept
+    (n_done = 0, NaN statistics) so the report can list them as incomplete."""
+    if bootstrap < 2:
+        raise ValueError(f"bootstrap must be >= 2, got {bootstrap}")
+    Mkey = np.where(np.isnan(c.M), -1.0, c.M)
+    rows = zip(c.dim, c.L, c.R, Mkey, strict=True)
+    keys = sorted({(int(d), int(L), float(R), float(M)) for d, L, R, M in rows})
+    out = []
+    for d, L, R, Mk in keys:
+        sel = np.flatnonzero((c.dim == d) & (c.L == L) & (c.R == R) & (Mkey == Mk))
+        st = c.status[sel]
+        done = sel[st == STATUS_DONE]
+        done = done[np.argsort(c.sample[done], kind="stable")]
+        M = float("nan") if Mk == -1.0 else Mk
+        N = L**d
+        vals = np.stack([c.dn_max[done], c.dsig_max[done]], axis=1)
+        key = M if c.variant == "random_thresholds" else R
+        vb = bootstrap_variances(vals, bootstrap, bootstrap_rng(seed, d, L, key))
+        obs = {name: obs_stats(vals[:, j], N, vb[:, j]) for j, name in enumerate(OBSERVABLES)}
+        ms, ss = mean_curve(c.sigma[done])
+        mn, sn = mean_curve(c.n[done])
+        out.append(
+            Point(
+                dim=d, L=L, R=R, M=M, x=control_value(c.variant, R, M), N=N, n_done=done.size,
+                n_pending=int(np.sum(st == STATUS_PENDING)), n_failed=int(np.sum(st == STATUS_FAILED)),
+                n_checkpointed=int(np.sum(st == STATUS_CHECKPOINTED)), n_total=sel.size,
+                cpu_s=float(np.sum(c.cpu_s[done])), wall_s=float(np.sum(c.wall_s[done])), rows=done, obs=obs,
+                mean_sigma=ms, se_sigma=ss, mean_n=mn, se_n=sn,
+            )
+        )
+    out.sort(key=lambda p: (p.dim, p.L, p.x))
+    return out

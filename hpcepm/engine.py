@@ -1,0 +1,494 @@
+"""The AQS loop of one sample (DESIGN.md section 1, INTERFACES.md): no MPI, no HDF5.
+
+State: the offset-free stress field s and the strain gamma, with sigma_j = s_j + gamma (mu = 1): the
+uniform elastic load of a trigger is one scalar add instead of a pass over the lattice.
+
+    trigger:    margin_j = th_j - (s_j + gamma),  i* = argmin margin (first flat index on ties),
+                gamma <- gamma + margin_i*;  site i* yields with d = eta (forced: no float comparison)
+    avalanche:  U = {j : |s_j + gamma| > th_j} (increasing flat index),
+                d_j = sign(sigma_j) (|sigma_j| - th_j + eta_j) for j in U, all at once
+    each step:  s <- s + G * d   (Propagator: sparse kernel adds for k <= k_star, FFT above)
+    random_thresholds: every yielding site then draws th = 1 + 0.1 z (z with th <= 0 skipped), after its
+                d was computed with the old threshold.
+
+An initially unstable state is first relaxed as an avalanche at strain 0 (no trigger). An avalanche still
+unstable after params.step_limit steps raises RuntimeError.
+
+Random numbers (INTERFACES.md): three PCG64 streams from the task seed, k = 0 initial state, 1 eta,
+2 thresholds; eta and z drawn from preallocated blocks, consumed in the convention order (trigger, then
+each step's sites in increasing flat index), which gives the same sequence as one-at-a-time draws. The
+blocks and their read positions are part of the saved state, so a restart is bitwise exact.
+
+Speed: the sparse steps of an avalanche run inside one numba function (_sparse_steps); FFT steps, draw
+refills and the threshold skip rule go through the Python step (_python_step), which does the same
+operations in the same order (a test checks the two give the same bits). Numba's on-disk cache keys a
+function on its own file only: after editing propagator.py or observables.py in place, delete
+hpcepm/__pycache__/engine.*.nbi so that _sparse_steps is compiled again with them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+
+import numba
+import numpy as np
+
+from .kernel import make_kernel
+from .observables import Recorder, count_yields, invariant_line_means
+from .propagator import Propagator, sparse_apply_scan
+from .sample import COUNTERS, Result, SampleParams
+
+STREAM_INITIAL, STREAM_ETA, STREAM_THRESHOLD = 0, 1, 2
+NEW_THRESHOLD_MEAN, NEW_THRESHOLD_STD = 1.0, 0.1
+STATE_VERSION = 1
+MIN_BLOCK = 4096  # random draws per block (at least N): few refills, small saved state
+POLL_S = 0.2  # should_stop is polled at most this often
+_M64 = (1 << 64) - 1
+
+
+def task_streams(seed: np.random.SeedSequence | int) -> tuple[np.random.Generator, ...]:
+    """Generator(PCG64(SeedSequence(ss.entropy, spawn_key=ss.spawn_key + (k,)))) for k = 0, 1, 2."""
+    if isinstance(seed, bool) or not isinstance(seed, (np.random.SeedSequence, int, np.integer)):
+        raise ValueError(f"seed must be a numpy SeedSequence or a non-negative int, got {seed!r}")
+    if not isinstance(seed, np.random.SeedSequence):
+        if seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+        seed = np.random.SeedSequence(int(seed))
+    return tuple(
+        np.random.Generator(
+            np.random.PCG64(np.random.SeedSequence(seed.entropy, spawn_key=tuple(seed.spawn_key) + (k,)))
+        )
+        for k in (STREAM_INITIAL, STREAM_ETA, STREAM_THRESHOLD)
+    )
+
+
+def _bitgen_get(rng: np.random.Generator) -> np.ndarray:
+    """PCG64 state as uint64 [state_hi, state_lo, inc_hi, inc_lo, has_uint32, uinteger]."""
+    st = rng.bit_generator.state
+    s, inc = st["state"]["state"], st["state"]["inc"]
+    return np.array([s >> 64, s & _M64, inc >> 64, inc & _M64, st["has_uint32"], st["uinteger"]],
+                    dtype=np.uint64)
+
+
+def _bitgen_set(rng: np.random.Generator, a: np.ndarray) -> None:
+    a = [int(v) for v in np.asarray(a, dtype=np.uint64)]
+    rng.bit_generator.state = {"bit_generator": "PCG64",
+                               "state": {"state": (a[0] << 64) | a[1], "inc": (a[2] << 64) | a[3]},
+                               "has_uint32": a[4], "uinteger": a[5]}
+
+
+class DrawBuffer:
+    """A block of draws of one stream (`kind` 'exponential' or 'normal'), read forward from `pos`.
+
+    ensure(k) makes buf[pos:pos + k] valid: the unread tail moves to the front and the rest of the block
+    is refilled with fresh draws, so the values come out in stream order whatever the block size."""
+
+    def __init__(self, rng: np.random.Generator, kind: str, size: int) -> None:
+        self.rng = rng
+        self._fill = rng.standard_exponential if kind == "exponential" else rng.standard_normal
+        self.buf = np.empty(size)
+        self.pos = size  # empty: the first ensure() draws
+
+    def ensure(self, k: int) -> None:
+        if self.pos + k > self.buf.size:
+            r = self.buf.size - self.pos
+            self.buf[:r] = self.buf[self.pos:]
+            self._fill(out=self.buf[r:])
+            self.pos = 0
+
+    def take(self) -> float:
+        self.ensure(1)
+        v = self.buf[self.pos]
+        self.pos += 1
+        return float(v)
+
+
+@numba.njit(cache=True)
+def avalanche_increments(s, th, offset, sites, k, eta, pos, d):
+    """d[m] = sign(v)(|v| - th_j + eta[pos + m]), v = s_j + offset, j = sites[m]; returns sum(d)."""
+    tot = 0.0
+    for m in range(k):
+        j = sites[m]
+        v = s[j] + offset
+        if v > 0.0:
+            x = v - th[j] + eta[pos + m]
+        else:
+            x = -(-v - th[j] + eta[pos + m])
+        d[m] = x
+        tot += x
+    return tot
+
+
+# Status codes of _sparse_steps: why it handed the avalanche back to Python.
+_DONE, _NEEDS_FFT, _NEEDS_DRAWS, _SLOW_THRESHOLD, _STEP_LIMIT = 0, 1, 2, 3, 4
+
+
+@numba.njit(cache=True)
+def _sparse_steps(s, th, gamma, sites, d, k, trigger_first, eta, eta_pos, zbuf, z_pos, random_th,
+                  counts, line_counts, dim, L, nmax, mark, aval_id, track,
+                  kern, use_table, n0, n1, n2, c0, c1, c2, kstar, steps, limit, dsum):
+    """The avalanche's steps done without leaving numba, from a step not begun yet (sites[:k] yield in it):
+    exactly the operations of Simulation._python_step, in the same order. Stops when the avalanche is over
+    (_DONE) or when the next step needs the caller: an FFT step (k > kstar), a draw block refill, a new
+    threshold <= 0 (the skip rule), or the step limit. Returns
+    (status, k, eta_pos, z_pos, nmax, steps, events, distinct, sparse_steps, dsum)."""
+    events = 0
+    distinct = 0
+    nsp = 0
+    while True:
+        if steps >= limit:
+            return _STEP_LIMIT, k, eta_pos, z_pos, nmax, steps, events, distinct, nsp, dsum
+        if k > kstar:
+            return _NEEDS_FFT, k, eta_pos, z_pos, nmax, steps, events, distinct, nsp, dsum
+        if eta_pos + k > eta.size or (random_th and z_pos + k > zbuf.size):
+            return _NEEDS_DRAWS, k, eta_pos, z_pos, nmax, steps, events, distinct, nsp, dsum
+        if random_th:
+            for m in range(k):
+                if not NEW_THRESHOLD_MEAN + NEW_THRESHOLD_STD * zbuf[z_pos + m] > 0.0:
+                    return _SLOW_THRESHOLD, k, eta_pos, z_pos, nmax, steps, events, distinct, nsp, dsum
+        if trigger_first:
+            x = eta[eta_pos]
+            d[0] = x
+            trigger_first = False
+        else:
+            x = avalanche_increments(s, th, gamma, sites, k, eta, eta_pos, d)
+        eta_pos += k
+        if random_th:
+            for m in range(k):
+                th[sites[m]] = NEW_THRESHOLD_MEAN + NEW_THRESHOLD_STD * zbuf[z_pos + m]
+            z_pos += k
+        nmax, new = count_yields(sites, k, counts, line_counts, dim, L, nmax, mark, aval_id, track)
+        distinct += new
+        nu = sparse_apply_scan(s, kern, use_table, n0, n1, n2, sites, d, k, th, gamma, sites, c0, c1, c2)
+        dsum += x
+        events += k
+        steps += 1
+        nsp += 1
+        if nu == 0:
+            return _DONE, k, eta_pos, z_pos, nmax, steps, events, distinct, nsp, dsum
+        k = nu
+
+
+class Simulation:
+    """One AQS sample, advanced in pieces; see INTERFACES.md for the contract.
+
+    Simulation(params, seed, state=None, switch=None):
+      state: (sigma, thresholds) arrays of shape (L,)*D that replace the drawn initial state (test cases);
+      switch: overrides the propagator's k_star (tests force the sparse or the FFT path); it is saved
+      with the state and reported as Result.fft_switch.
+    gamma: the strain up to which the run is complete (every trigger at a strain <= gamma is done).
+    done, rec (the observables.Recorder), prop (the Propagator), s and th (flat offset-free stresses,
+    sigma = s + strain of the last trigger, and thresholds), fast (False: every step in Python, for tests).
+    After a RuntimeError (runaway avalanche) the object is unusable.
+    """
+
+    def __init__(self, params: SampleParams, seed: np.random.SeedSequence | int,
+                 state: tuple[np.ndarray, np.ndarray] | None = None, switch: int | None = None) -> None:
+        self._setup(params, switch)
+        rng_init, rng_eta, rng_th = task_streams(seed)
+        self._eta = DrawBuffer(rng_eta, "exponential", self._block)
+        self._z = DrawBuffer(rng_th, "normal", self._block if self._random_th else 0)
+        if state is None:
+            from .initial import initial_state
+
+            sigma, th = initial_state(params, rng_init)
+        else:
+            sigma, th = state
+        shape = (params.L,) * params.dim
+        for name, a in (("sigma", sigma), ("thresholds", th)):
+            if np.shape(a) != shape:
+                raise ValueError(f"initial {name} must have shape {shape}, got {np.shape(a)}")
+        self.s = np.array(sigma, dtype=np.float64).reshape(-1)
+        self.th = np.array(th, dtype=np.float64).reshape(-1)
+        if not np.all(np.isfinite(self.s)):
+            raise ValueError("initial sigma must be finite")
+        if not np.all(self.th > 0) or not np.all(np.isfinite(self.th)):
+            raise ValueError("initial thresholds must be finite and > 0")
+        self._gload = 0.0  # strain of the last trigger: the uniform load offset of s
+        self._reached = 0.0
+        self._relaxed = False
+        self._dsum = 0.0  # sum of every plastic increment so far
+        self._mean0 = float(self.s.mean())
+        self._lines0 = invariant_line_means(self.s, params.dim, params.L)
+        self._wall = 0.0
+        self._cpu = 0.0
+        self.done = False
+
+    def _setup(self, params: SampleParams, switch: int | None) -> None:
+        if not isinstance(params, SampleParams):
+            raise ValueError(f"params must be a SampleParams, got {type(params).__name__}")
+        self.params = params
+        self.kernel = make_kernel(params.dim, params.L)
+        self.prop = Propagator(self.kernel, params.threads, switch)
+        N = params.N
+        self._N = N
+        self._block = max(N, MIN_BLOCK)
+        self._random_th = params.variant == "random_thresholds"
+        self.rec = Recorder(params)
+        self._sites = np.zeros(N, dtype=np.int64)  # this step's yielding sites, then the scan's output
+        self._d = np.zeros(N)
+        self._margin = np.zeros(N)
+        self._limit = params.step_limit
+        self._sparse_args = self.prop.sparse_args()
+        self.fast = True  # False: every step in _python_step (tests check both give the same bits)
+
+    @property
+    def gamma(self) -> float:
+        return self._reached
+
+    # ---- one avalanche -----------------------------------------------------------------------------------
+    def _renew_thresholds(self, k: int) -> None:
+        z = self._z
+        z.ensure(k)
+        new = NEW_THRESHOLD_MEAN + NEW_THRESHOLD_STD * z.buf[z.pos:z.pos + k]
+        if np.all(new > 0.0):
+            self.th[self._sites[:k]] = new
+            z.pos += k
+            return
+        for m in range(k):  # a z with th <= 0 (|z| >= 10) is skipped: one at a time here, never in practice
+            while True:
+                t = NEW_THRESHOLD_MEAN + NEW_THRESHOLD_STD * z.take()
+                if t > 0.0:
+                    break
+            self.th[self._sites[m]] = t
+
+    def _python_step(self, k: int, trigger_first: bool) -> tuple[int, float]:
+        """One avalanche step of sites[:k] in Python (FFT steps, refills, the threshold skip rule):
+        increments (the trigger's is eta), new thresholds, yield counts, sigma += G * d with the scan.
+        Returns (nu, sum of this step's increments)."""
+        s, th, sites, d, eta = self.s, self.th, self._sites, self._d, self._eta
+        gamma = self._gload
+        eta.ensure(k)
+        if trigger_first:
+            x = float(eta.buf[eta.pos])
+            d[0] = x
+        else:
+            x = avalanche_increments(s, th, gamma, sites, k, eta.buf, eta.pos, d)
+        eta.pos += k
+        if self._random_th:
+            self._renew_thresholds(k)
+        self._distinct += self.rec.yields(sites, k)
+        self.rec.counters["fft_steps" if k > self.prop.k_star else "sparse_steps"] += 1
+        return self.prop.apply_scan(s, sites, d, k, th, gamma, sites), x
+
+    def _avalanche(self, trigger: int | None, k: int) -> None:
+        """The trigger site (if any), then every unstable site at once until all are stable.
+        Without a trigger, self._sites[:k] are the unstable sites of the current state. Sparse steps run
+        in _sparse_steps (numba), the others in _python_step: the same operations in the same order."""
+        if k == 0:
+            return
+        rec, cnt, eta, z = self.rec, self.rec.counters, self._eta, self._z
+        gamma = self._gload
+        nmax0 = rec.begin_avalanche()
+        first = trigger is not None
+        if first:
+            self._sites[0] = trigger
+        steps = events = 0
+        self._distinct = 0
+        dsum = 0.0
+        sp = self._sparse_args
+        while True:
+            if self.fast:
+                status, k, eta.pos, z.pos, rec.nmax, steps, ev, di, nsp, dsum = _sparse_steps(
+                    self.s, self.th, gamma, self._sites, self._d, k, first, eta.buf, eta.pos, z.buf, z.pos,
+                    self._random_th, rec.counts, rec.line_counts, self.params.dim, self.params.L, rec.nmax,
+                    rec.mark, rec.aval_id, rec.track, *sp, self.prop.k_star, steps, self._limit, dsum)
+                events += ev
+                self._distinct += di
+                cnt["sparse_steps"] += nsp
+                first = first and ev == 0
+                if status == _DONE:
+                    break
+            if steps >= self._limit:
+                raise RuntimeError(
+                    f"runaway avalanche: still {k} unstable sites after {steps} steps at gamma={gamma!r} "
+                    f"(params.max_avalanche_steps, step_limit={self._limit})")
+            nu, x = self._python_step(k, first)
+            first = False
+            dsum += x
+            events += k
+            steps += 1
+            if nu == 0:
+                break
+            k = nu
+        self._dsum += dsum
+        cnt["steps"] += steps
+        cnt["events"] += events
+        rec.end_avalanche(gamma, events, self._distinct, dsum, nmax0)
+
+    # ---- driving -----------------------------------------------------------------------------------------
+    def advance(self, gamma: float | None = None, should_stop: Callable[[], bool] | None = None) -> bool:
+        """Run until every grid point <= gamma (default gamma_max) is recorded; False if should_stop said so
+        (polled between AQS steps, at most every POLL_S seconds)."""
+        p = self.params
+        if gamma is not None and (isinstance(gamma, bool) or not isinstance(gamma, (int, float, np.number))
+                                  or math.isnan(gamma)):
+            raise ValueError(f"gamma must be a number (the strain to advance to), got {gamma!r}")
+        target = p.gamma_max if gamma is None else min(float(gamma), p.gamma_max)
+        t0, c0 = time.perf_counter(), time.process_time()
+        last_poll = t0
+        rec, prop = self.rec, self.prop
+        try:
+            if not self._relaxed:
+                self._avalanche(None, prop.scan(self.s, self.th, 0.0, self._sites))
+                self._relaxed = True
+            while not self.done:
+                i, x = prop.next_trigger(self.s, self.th, self._gload, self._margin)
+                g_next = self._gload + x
+                rec.record_before(g_next, self.s)
+                if g_next > p.gamma_max:
+                    rec.record_before(math.inf, self.s)
+                    self.done = True
+                    self._reached = p.gamma_max
+                    break
+                if g_next > target:
+                    break
+                if should_stop is not None:
+                    now = time.perf_counter()
+                    if now - last_poll >= POLL_S:
+                        last_poll = now
+                        if should_stop():
+                            self._reached = max(self._reached, self._gload)
+                            return False
+                self._gload = g_next
+                rec.counters["triggers"] += 1
+                self._avalanche(i, 1)
+            self._reached = max(self._reached, target)
+            return True
+        finally:
+            self._wall += time.perf_counter() - t0
+            self._cpu += time.process_time() - c0
+
+    # ---- results -----------------------------------------------------------------------------------------
+    @property
+    def fft_switch(self) -> int:
+        return self.prop.k_star
+
+    def residuals(self) -> tuple[float, float]:
+        """(residual_mean_stress, residual_line_means) of the current state (observables.py)."""
+        r_mean = abs(float(self.s.mean()) - (self._mean0 - self._dsum / self._N))
+        drift = invariant_line_means(self.s, self.params.dim, self.params.L) - self._lines0
+        return r_mean, float(drift.max() - drift.min())
+
+    def result(self) -> Result:
+        if not self.done:
+            raise RuntimeError("result() needs a finished run: call advance() until done")
+        p, rec = self.params, self.rec
+        r_mean, r_lines = self.residuals()
+        shape = (p.L,) * p.dim
+        return Result(
+            gamma=p.grid,
+            sigma=rec.sig_grid.copy(),
+            n=rec.n_grid.copy(),
+            dsig_max=rec.dsig_max,
+            gamma_at_dsig_max=rec.gamma_at_dsig_max,
+            dn_max=rec.dn_max,
+            gamma_at_dn_max=rec.gamma_at_dn_max,
+            counters=dict(rec.counters),
+            wall_s=self._wall,
+            cpu_s=self._cpu,
+            residual_mean_stress=r_mean,
+            residual_line_means=r_lines,
+            fft_switch=self.prop.k_star,
+            snapshot_gamma=rec.snap_gamma.copy(),
+            snapshot_counts=rec.snap_counts.reshape((-1,) + shape).copy() if p.snapshots else None,
+            avalanches=rec.avalanche_array() if p.avalanches else None,
+        )
+
+    # ---- saved state -------------------------------------------------------------------------------------
+    def save_state(self) -> dict[str, np.ndarray]:
+        """Flat {name: array} (scalars as 0-d arrays), storable as .npz or an HDF5 group; with from_state the
+        continuation is bitwise identical to an uninterrupted run (wall/cpu times aside)."""
+        st = {
+            "state_version": np.array(STATE_VERSION),
+            "params_json": _params_bytes(self.params),
+            "s": self.s.copy(),
+            "th": self.th.copy(),
+            "gload": np.array(self._gload),
+            "reached": np.array(self._reached),
+            "relaxed": np.array(self._relaxed),
+            "done": np.array(self.done),
+            "dsum": np.array(self._dsum),
+            "mean0": np.array(self._mean0),
+            "lines0": self._lines0.copy(),
+            "wall_s": np.array(self._wall),
+            "cpu_s": np.array(self._cpu),
+            "fft_switch": np.array(self.prop.k_star),
+            "eta_buf": self._eta.buf.copy(),
+            "eta_pos": np.array(self._eta.pos),
+            "eta_rng": _bitgen_get(self._eta.rng),
+            "z_buf": self._z.buf.copy(),
+            "z_pos": np.array(self._z.pos),
+            "z_rng": _bitgen_get(self._z.rng),
+        }
+        st.update(self.rec.get_state())
+        return st
+
+    @classmethod
+    def from_state(cls, params: SampleParams, state: dict[str, np.ndarray]) -> Simulation:
+        """Rebuild a Simulation saved by save_state() for the same params (ValueError otherwise)."""
+        if not isinstance(params, SampleParams):
+            raise ValueError(f"params must be a SampleParams, got {type(params).__name__}")
+        try:
+            version = int(np.asarray(state["state_version"]))
+            saved = bytes(np.asarray(state["params_json"], dtype=np.uint8))
+        except KeyError as e:
+            raise ValueError(f"state lacks entry {e.args[0]!r}: not an engine state") from None
+        if version != STATE_VERSION:
+            raise ValueError(f"state_version {version} is not supported (expected {STATE_VERSION})")
+        if saved != bytes(_params_bytes(params)):
+            raise ValueError(f"state was saved for other parameters: {saved.decode()} != "
+                             f"{bytes(_params_bytes(params)).decode()}")
+        self = cls.__new__(cls)
+        try:
+            self._setup(params, int(np.asarray(state["fft_switch"])))
+            N = params.N
+            self.s = _exact(state, "s", (N,), np.float64)
+            self.th = _exact(state, "th", (N,), np.float64)
+            self._gload = float(np.asarray(state["gload"]))
+            self._reached = float(np.asarray(state["reached"]))
+            self._relaxed = bool(np.asarray(state["relaxed"]))
+            self.done = bool(np.asarray(state["done"]))
+            self._dsum = float(np.asarray(state["dsum"]))
+            self._mean0 = float(np.asarray(state["mean0"]))
+            self._lines0 = _exact(state, "lines0", (2 * params.L,), np.float64)
+            self._wall = float(np.asarray(state["wall_s"]))
+            self._cpu = float(np.asarray(state["cpu_s"]))
+            _, rng_eta, rng_th = task_streams(0)  # placeholders, their states are overwritten below
+            self._eta = DrawBuffer(rng_eta, "exponential", self._block)
+            self._eta.buf = _exact(state, "eta_buf", (self._block,), np.float64)
+            self._eta.pos = int(np.asarray(state["eta_pos"]))
+            _bitgen_set(rng_eta, state["eta_rng"])
+            zsize = self._block if self._random_th else 0
+            self._z = DrawBuffer(rng_th, "normal", zsize)
+            self._z.buf = _exact(state, "z_buf", (zsize,), np.float64)
+            self._z.pos = int(np.asarray(state["z_pos"]))
+            _bitgen_set(rng_th, state["z_rng"])
+            self.rec.set_state(state)
+        except KeyError as e:
+            raise ValueError(f"state lacks entry {e.args[0]!r}") from None
+        return self
+
+
+def _params_bytes(params: SampleParams) -> np.ndarray:
+    return np.frombuffer(json.dumps(params.to_dict(), sort_keys=True).encode(), dtype=np.uint8).copy()
+
+
+def _exact(state: dict[str, np.ndarray], name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+    a = np.asarray(state[name])
+    if a.shape != shape or a.dtype != dtype:
+        raise ValueError(f"state entry {name!r} has shape {a.shape} / {a.dtype}, expected {shape} / {dtype}")
+    return a.copy()
+
+
+def run(params: SampleParams, seed: np.random.SeedSequence | int) -> Result:
+    """One sample to gamma_max: Simulation(params, seed).advance(); .result()."""
+    sim = Simulation(params, seed)
+    sim.advance()
+    return sim.result()
+
+
+__all__ = ["COUNTERS", "DrawBuffer", "Simulation", "run", "task_streams"]

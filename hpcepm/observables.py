@@ -1,0 +1,170 @@
+"""The recorder of one AQS run: grid curves, maxima, counters, optional snapshots and avalanche list.
+
+Work per avalanche step is O(k) (k yielding sites); O(N) work happens only when a grid point or a
+snapshot is recorded, and at the end (residuals).
+
+Lines: family a (axis a = 0..D-1) has L lines, line c = the L^(D-1) sites with coordinate a equal to c
+(2D: rows x = c and columns y = c; 3D: x-, y- and z-planes). line_counts[a * L + c] = how many distinct
+sites of that line have yielded at least once, and
+
+    n = max over a, c of line_counts[a L + c] / L^(D-1).
+
+Grid (sample.py): sigma(gamma_k) = mean(s) + gamma_k with the state after every avalanche triggered at a
+strain <= gamma_k (sigma_j = s_j + gamma between triggers, slope mu = 1); n(gamma_k) likewise.
+Avalanche: Delta_sigma = (sum of its increments) / N; Delta_n = n after - n before. The maxima keep the
+first avalanche attaining them; with no avalanche at all they stay NaN. An initial relaxation (strain 0,
+no trigger) counts as an avalanche like any other.
+
+Invariants at the end (sample.Result):
+    residual_mean_stress = |mean(s_end) - (mean(s_0) - sum(d) / N)|          (the offset gamma cancels)
+    residual_line_means  = max - min over the lines of families 0 and 1 of (line mean now - at start)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .sample import AVALANCHE_DTYPE, COUNTERS, SampleParams
+
+
+@numba.njit(cache=True)
+def count_yields(sites, k, counts, line_counts, dim, L, nmax, mark, aval_id, track):
+    """Count the yields of sites[:k]: per-site events, first-yield line counts, the running max line count
+    nmax, and (track) the sites not yet seen in avalanche aval_id. Returns (nmax, new distinct sites)."""
+    new = 0
+    for m in range(k):
+        j = sites[m]
+        c = counts[j]
+        counts[j] = c + 1
+        if c == 0:
+            if dim == 2:
+                x = j // L
+                y = j - x * L
+                a = line_counts[x] + 1
+                line_counts[x] = a
+                b = line_counts[L + y] + 1
+                line_counts[L + y] = b
+                nmax = max(nmax, a, b)
+            else:
+                x = j // (L * L)
+                r = j - x * L * L
+                y = r // L
+                z = r - y * L
+                a = line_counts[x] + 1
+                line_counts[x] = a
+                b = line_counts[L + y] + 1
+                line_counts[L + y] = b
+                e = line_counts[2 * L + z] + 1
+                line_counts[2 * L + z] = e
+                nmax = max(nmax, a, b, e)
+        if track and mark[j] != aval_id:
+            mark[j] = aval_id
+            new += 1
+    return nmax, new
+
+
+def invariant_line_means(s: np.ndarray, dim: int, L: int) -> np.ndarray:
+    """Means of the lines of families 0 and 1 (2D rows and columns, 3D x- and y-planes), concatenated."""
+    a = s.reshape((L,) * dim)
+    return np.concatenate([a.mean(axis=tuple(b for b in range(dim) if b != ax)) for ax in (0, 1)])
+
+
+class Recorder:
+    """Everything a run records besides the fields themselves (module docstring)."""
+
+    # (attribute, dtype) of the arrays and scalars that make the recorder's saved state
+    _ARRAYS = ("counts", "line_counts", "sig_grid", "n_grid", "snap_counts", "mark")
+    _SCALARS = ("nmax", "kgrid", "ksnap", "aval_id", "dsig_max", "gamma_at_dsig_max", "dn_max",
+                "gamma_at_dn_max")
+
+    def __init__(self, params: SampleParams) -> None:
+        self.params = params
+        self.dim, self.L, self.N = params.dim, params.L, params.N
+        self.per_line = params.L ** (params.dim - 1)
+        self.grid = params.grid
+        self.snap_gamma = np.array(params.snapshots, dtype=np.float64)
+        self.track = bool(params.avalanches)
+        self.counts = np.zeros(self.N, dtype=np.int32)
+        self.line_counts = np.zeros(self.dim * self.L, dtype=np.int64)
+        self.nmax = 0
+        self.sig_grid = np.full(self.grid.size, np.nan)
+        self.n_grid = np.full(self.grid.size, np.nan)
+        self.kgrid = 0
+        self.snap_counts = np.zeros((self.snap_gamma.size, self.N), dtype=np.int32)
+        self.ksnap = 0
+        self.mark = np.zeros(self.N if self.track else 1, dtype=np.int64)
+        self.aval_id = 0
+        self.avalanches: list[tuple[float, int, int, float, float]] = []
+        self.dsig_max = self.gamma_at_dsig_max = math.nan
+        self.dn_max = self.gamma_at_dn_max = math.nan
+        self.counters = dict.fromkeys(COUNTERS, 0)
+
+    @property
+    def n(self) -> float:
+        return self.nmax / self.per_line
+
+    def record_before(self, g_next: float, s: np.ndarray) -> None:
+        """Record every grid point and snapshot at a strain < g_next: the next trigger happens at g_next,
+        so their values are final. `s` is the offset-free field (sigma = s + gamma)."""
+        k = self.kgrid
+        if k < self.grid.size and self.grid[k] < g_next:
+            mean = float(s.mean())
+            n = self.n
+            while k < self.grid.size and self.grid[k] < g_next:
+                self.sig_grid[k] = mean + self.grid[k]
+                self.n_grid[k] = n
+                k += 1
+            self.kgrid = k
+        while self.ksnap < self.snap_gamma.size and self.snap_gamma[self.ksnap] < g_next:
+            self.snap_counts[self.ksnap] = self.counts
+            self.ksnap += 1
+
+    def begin_avalanche(self) -> int:
+        """Start an avalanche; returns nmax before it."""
+        self.aval_id += 1
+        return self.nmax
+
+    def yields(self, sites: np.ndarray, k: int) -> int:
+        """Count one step's yields (O(k)); returns how many sites are new to the current avalanche."""
+        self.nmax, new = count_yields(sites, k, self.counts, self.line_counts, self.dim, self.L, self.nmax,
+                                      self.mark, self.aval_id, self.track)
+        return new
+
+    def end_avalanche(self, gamma: float, events: int, sites: int, dsum: float, nmax_before: int) -> None:
+        dsig = dsum / self.N
+        dn = (self.nmax - nmax_before) / self.per_line
+        if not dsig <= self.dsig_max:  # NaN-aware: the first avalanche sets it, later ones must exceed it
+            self.dsig_max, self.gamma_at_dsig_max = dsig, gamma
+        if not dn <= self.dn_max:
+            self.dn_max, self.gamma_at_dn_max = dn, gamma
+        if self.track:
+            self.avalanches.append((gamma, events, sites, dsig, dn))
+
+    def avalanche_array(self) -> np.ndarray:
+        return np.array(self.avalanches, dtype=AVALANCHE_DTYPE)
+
+    # ---- saved state -----------------------------------------------------------------------------------
+    def get_state(self) -> dict[str, np.ndarray]:
+        out = {f"rec_{a}": getattr(self, a).copy() for a in self._ARRAYS}
+        out.update({f"rec_{a}": np.array(getattr(self, a)) for a in self._SCALARS})
+        out["rec_avalanches"] = self.avalanche_array()
+        out["rec_counters"] = np.array([self.counters[c] for c in COUNTERS], dtype=np.int64)
+        return out
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        for a in self._ARRAYS:
+            cur = getattr(self, a)
+            new = np.asarray(state[f"rec_{a}"])
+            if new.shape != cur.shape or new.dtype != cur.dtype:
+                raise ValueError(f"state entry rec_{a} has shape {new.shape} / {new.dtype}, expected "
+                                 f"{cur.shape} / {cur.dtype}")
+            setattr(self, a, new.copy())
+        for a in self._SCALARS:
+            v = np.asarray(state[f"rec_{a}"]).item()
+            setattr(self, a, int(v) if a in ("nmax", "kgrid", "ksnap", "aval_id") else float(v))
+        av = np.asarray(state["rec_avalanches"])
+        self.avalanches = [tuple(r.item()) for r in av]
+        self.counters = {c: int(v) for c, v in zip(COUNTERS, np.asarray(state["rec_counters"]), strict=True)}

@@ -1,0 +1,210 @@
+"""Builders of synthetic result files in the layout of docs/FORMAT.md (serial h5py), with known answers.
+
+`write_results(path, tasks, ...)` writes any set of rows; `scaling_campaign(...)` makes rows whose
+chi_dis follows a chosen scaling form; `overshoot_curves(...)` plants a stress overshoot below a chosen R.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+
+import h5py
+import numpy as np
+
+
+@dataclass
+class Rows:
+    """Task rows: per-row arrays (T,) and curves (T, K+1)."""
+
+    dim: np.ndarray
+    L: np.ndarray
+    R: np.ndarray
+    M: np.ndarray
+    sample: np.ndarray
+    status: np.ndarray
+    cpu_s: np.ndarray
+    dn_max: np.ndarray
+    dsig_max: np.ndarray
+    sigma: np.ndarray
+    n: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+
+def write_results(
+    path,
+    rows: Rows,
+    gamma: np.ndarray,
+    *,
+    job_hash: str = "a" * 64,
+    variant: str = "standard",
+    format_name: str = "hpcepm-results",
+    format_version: int = 1,
+    job_name: str = "synthetic",
+    snapshots: dict | None = None,
+    rows_as_attr: bool = False,
+) -> None:
+    """Write a result file. snapshots: {(dim, L): (gamma_s (S,), rows (T_DL,), counts (T_DL, S, L^D))}."""
+    T = rows.status.size
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = format_name
+        f.attrs["format_version"] = np.int64(format_version)
+        f.attrs["job_yaml"] = "name: synthetic\n"
+        f.attrs["job_hash"] = job_hash
+        f.attrs["job_name"] = job_name
+        f.attrs["variant"] = variant
+        f.attrs["hpcepm_version"] = "0.1.0"
+        f.attrs["git_commit"] = "0" * 40
+        f.attrs["versions"] = json.dumps({"numpy": np.__version__})
+        f.attrs["created"] = "2026-01-01T00:00:00Z"
+        f.attrs["updated"] = "2026-01-01T00:00:00Z"
+        f.attrs["seed"] = np.int64(1)
+        f.attrs["gamma_max"] = float(gamma[-1])
+        f.attrs["dgamma"] = float(gamma[1] - gamma[0]) if gamma.size > 1 else 0.0
+        g = f.create_dataset("grid/gamma", data=gamma)
+        g.make_scale("gamma")
+        g.attrs["units"] = "strain"
+        g.attrs["long_name"] = "macroscopic shear strain"
+        t = f.create_group("tasks")
+        spec = {
+            "dim": ("i1", rows.dim),
+            "L": ("i4", rows.L),
+            "R": ("f8", rows.R),
+            "M": ("f8", rows.M),
+            "sample": ("i4", rows.sample),
+            "status": ("i1", rows.status),
+            "attempts": ("i2", np.ones(T)),
+            "wall_s": ("f8", rows.cpu_s),
+            "cpu_s": ("f8", rows.cpu_s),
+            "rank": ("i4", np.zeros(T)),
+            "host": ("S64", np.array([b"node"] * T)),
+            "fft_switch": ("i4", np.zeros(T)),
+            "threads": ("i2", np.ones(T)),
+            "residual_mean_stress": ("f8", np.zeros(T)),
+            "residual_line_means": ("f8", np.zeros(T)),
+        }
+        for name in ("triggers", "steps", "events", "fft_steps", "sparse_steps"):
+            spec[name] = ("i8", np.zeros(T))
+        for name, (dt, v) in spec.items():
+            ds = t.create_dataset(name, data=np.asarray(v).astype(dt))
+            ds.attrs["units"] = "1"
+            ds.attrs["long_name"] = name
+        t.create_dataset("seed_key", data=np.zeros((T, 5), dtype="i8"))
+        o = f.create_group("obs")
+        done = rows.status == 1
+        for name, v in (
+            ("dn_max", rows.dn_max),
+            ("dsig_max", rows.dsig_max),
+            ("gamma_at_dn_max", np.full(T, 0.1)),
+            ("gamma_at_dsig_max", np.full(T, 0.1)),
+        ):
+            o.create_dataset(name, data=np.where(done, v, np.nan))
+        for name, v in (("sigma", rows.sigma), ("n", rows.n)):
+            ds = o.create_dataset(name, data=np.where(done[:, None], v, np.nan))
+            ds.dims[1].attach_scale(g)
+        if snapshots:
+            s = f.create_group("snapshots")
+            for (d, L), (sg, srows, counts) in snapshots.items():
+                if "gamma" not in s:
+                    s.create_dataset("gamma", data=np.asarray(sg, dtype=float))
+                s.create_dataset(f"counts_D{d}_L{L}", data=np.asarray(counts, dtype="i4"))
+                # store.py's layout: the task rows in a sibling dataset (the reader also takes an attribute).
+                if rows_as_attr:
+                    s[f"counts_D{d}_L{L}"].attrs["rows"] = np.asarray(srows, dtype="i8")
+                else:
+                    s.create_dataset(f"rows_D{d}_L{L}", data=np.asarray(srows, dtype="i8"))
+
+
+def grid(K: int = 20, gamma_max: float = 1.0) -> np.ndarray:
+    return np.arange(K + 1) * (gamma_max / K)
+
+
+def plain_curves(T: int, gamma: np.ndarray, rng: np.random.Generator, noise: float = 0.01) -> np.ndarray:
+    """Monotone loading curves 0.5 (1 - exp(-gamma / 0.1)) + noise: no overshoot."""
+    base = 0.5 * (1 - np.exp(-gamma / 0.1))
+    return base[None, :] + noise * rng.standard_normal((T, gamma.size))
+
+
+def overshoot_curves(
+    R: np.ndarray,
+    gamma: np.ndarray,
+    R_o: float,
+    rng: np.random.Generator,
+    height: float = 0.2,
+    noise: float = 0.01,
+) -> np.ndarray:
+    """Loading curves with a Gaussian bump of `height` at gamma = 0.2 for every row with R <= R_o."""
+    c = plain_curves(R.size, gamma, rng, noise)
+    bump = height * np.exp(-0.5 * ((gamma - 0.2) / 0.05) ** 2)
+    return c + np.where(np.asarray(R)[:, None] <= R_o, bump[None, :], 0.0)
+
+
+@dataclass
+class Scaling:
+    """chi_dis(R, L) = N^a F((R - R_c(L)) / R * N^c), F(u) = 1 / (1 + u^2), R_c(N) = Rc_inf - A N^-b."""
+
+    a: float = 0.5
+    c: float = 0.25
+    Rc_inf: float = 0.6
+    A: float = 2.0
+    b: float = 0.5
+    scale: float = 1.0  # F's amplitude
+
+    def Rc(self, N):
+        return self.Rc_inf - self.A * np.asarray(N, float) ** (-self.b)
+
+    def chi(self, R, N):
+        u = (np.asarray(R) - self.Rc(N)) / np.asarray(R) * np.asarray(N, float) ** self.c
+        return self.scale * np.asarray(N, float) ** self.a / (1 + u**2)
+
+    def fwhm(self, N):
+        """Exact FWHM in R: u = +-1 at R = Rc / (1 -+ N^-c)."""
+        Rc, w = self.Rc(N), np.asarray(N, float) ** (-self.c)
+        return Rc / (1 - w) - Rc / (1 + w)
+
+
+def scaling_rows(
+    model: Scaling,
+    dim: int,
+    Ls,
+    Rs,
+    samples: int,
+    rng: np.random.Generator,
+    K: int = 10,
+    cpu_per_sample: float = 1.0,
+) -> tuple[Rows, np.ndarray]:
+    """Rows whose dn_max and dsig_max are Gaussian with N Var = model.chi(R, N) (dsig_max twice smaller)."""
+    gamma = grid(K)
+    cols: dict[str, list] = {k: [] for k in ("dim", "L", "R", "sample", "dn", "ds", "cpu")}
+    for L in Ls:
+        N = L**dim
+        for R in Rs:
+            sd = np.sqrt(model.chi(R, N) / N)
+            cols["dim"] += [dim] * samples
+            cols["L"] += [L] * samples
+            cols["R"] += [R] * samples
+            cols["sample"] += list(range(samples))
+            cols["dn"] += list(0.3 + sd * rng.standard_normal(samples))
+            cols["ds"] += list(0.1 + 0.5 * sd * rng.standard_normal(samples))
+            cols["cpu"] += list(cpu_per_sample * N / 64 * (1 + 0.1 * rng.random(samples)))
+    T = len(cols["dim"])
+    R = np.array(cols["R"], dtype=float)
+    rows = Rows(
+        dim=np.array(cols["dim"]),
+        L=np.array(cols["L"]),
+        R=R,
+        M=np.full(T, np.nan),
+        sample=np.array(cols["sample"]),
+        status=np.ones(T, dtype=np.int64),
+        cpu_s=np.array(cols["cpu"]),
+        dn_max=np.array(cols["dn"]),
+        dsig_max=np.array(cols["ds"]),
+        sigma=plain_curves(T, gamma, rng),
+        n=np.clip(plain_curves(T, gamma, rng), 0, 1),
+    )
+    return rows, gamma
+
+
+def job_hash(name: str) -> str:
+    return hashlib.sha256(name.encode()).hexdigest()

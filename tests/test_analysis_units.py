@@ -1,0 +1,177 @@
+"""Unit tests of the analysis conventions (hpcepm.analysis): each test pins one formula of a docstring."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hpcepm.analysis.cost import subsample_sizes
+from hpcepm.analysis.overshoot import overshoot, overshoot_onset
+from hpcepm.analysis.peaks import find_peak, parabola_vertex
+from hpcepm.analysis.scaling import Curve, collapse, collapse_quality, powerlaw_fit, rc_fit
+from hpcepm.analysis.stats import bootstrap_rng, bootstrap_variances, control_value, obs_stats
+
+
+def test_chi_dis_is_N_times_unbiased_variance():
+    x = np.array([0.1, 0.4, 0.2, 0.7])
+    o = obs_stats(x, 64, np.array([1.0, 2.0]))
+    var = np.sum((x - x.mean()) ** 2) / 3
+    assert o.mean == pytest.approx(x.mean(), abs=1e-15)
+    assert o.chi == pytest.approx(64 * var, rel=1e-14)
+    assert o.se == pytest.approx(math.sqrt(var / 4), rel=1e-14)
+    assert o.chi_err == pytest.approx(64 * np.std([1.0, 2.0], ddof=1), rel=1e-14)
+
+
+def test_chi_dis_undefined_below_two_samples():
+    o = obs_stats(np.array([0.3]), 16, np.full(5, np.nan))
+    assert o.mean == 0.3 and math.isnan(o.chi) and math.isnan(o.se)
+
+
+def test_bootstrap_seeded_per_point_reproducible():
+    x = np.random.default_rng(3).standard_normal((50, 2))
+    a = bootstrap_variances(x, 100, bootstrap_rng(7, 2, 16, 0.5))
+    b = bootstrap_variances(x, 100, bootstrap_rng(7, 2, 16, 0.5))
+    c = bootstrap_variances(x, 100, bootstrap_rng(8, 2, 16, 0.5))
+    d = bootstrap_variances(x, 100, bootstrap_rng(7, 2, 16, 0.55))
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c) and not np.array_equal(a, d)
+
+
+def test_bootstrap_error_of_variance_matches_gaussian_theory():
+    # For Gaussian samples, err(s^2) / s^2 = sqrt(2 / (n - 1)).
+    n = 400
+    x = np.random.default_rng(0).standard_normal((n, 1))
+    vb = bootstrap_variances(x, 2000, bootstrap_rng(0, 2, 8, 1.0))[:, 0]
+    rel = np.std(vb, ddof=1) / np.var(x, ddof=1)
+    assert rel == pytest.approx(math.sqrt(2 / (n - 1)), rel=0.15)
+
+
+def test_control_parameter_is_R_or_inverse_M():
+    assert control_value("standard", 0.3, float("nan")) == 0.3
+    assert control_value("random_thresholds", 0.45, 2.0) == 0.5
+
+
+def test_parabola_vertex_exact_uneven_spacing():
+    x = np.array([0.1, 0.25, 0.6])
+    y = -3.0 * (x - 0.3) ** 2 + 2.0
+    xv, yv = parabola_vertex(x, y)
+    assert xv == pytest.approx(0.3, abs=1e-12) and yv == pytest.approx(2.0, abs=1e-12)
+
+
+def test_find_peak_local_fit_exact_on_parabola_and_fwhm_interpolated():
+    x = np.linspace(0.0, 2.0, 41)
+    y = np.maximum(4.0 - 9.0 * (x - 1.013) ** 2, 0.0) + 0.0
+    p = find_peak(x, y)
+    assert p.x_c == pytest.approx(1.013, abs=1e-9) and p.height == pytest.approx(4.0, abs=1e-9)
+    # Half maximum at |x - 1.013| = sqrt(2/9); linear interpolation between grid points of a parabola.
+    assert p.fwhm == pytest.approx(2 * math.sqrt(2 / 9), abs=2e-3)
+    assert p.reason == ""
+
+
+def test_fwhm_exact_for_piecewise_linear_peak():
+    x = np.linspace(-1, 1, 21)
+    y = 1.0 - np.abs(x)  # a tent: crossings of h/2 lie on its linear pieces, at |x| = 1 - h/2
+    p = find_peak(x, y)
+    assert p.fwhm == pytest.approx(2 * (1 - p.height / 2), abs=1e-12)
+    assert p.x_left == pytest.approx(-(1 - p.height / 2), abs=1e-12)
+
+
+def test_peak_at_edge_not_bracketed():
+    x = np.linspace(0, 1, 6)
+    p = find_peak(x, x**2)
+    assert math.isnan(p.x_c) and "not bracketed" in p.reason
+
+
+def test_fwhm_nan_when_half_maximum_not_reached():
+    x = np.linspace(0, 1, 11)
+    p = find_peak(x, 2.0 - (x - 0.3) ** 2)
+    assert math.isfinite(p.x_c) and math.isnan(p.fwhm) and "half maximum" in p.reason
+
+
+def test_powerlaw_fit_exact_and_too_few_points():
+    N = np.array([64.0, 256, 1024, 4096])
+    f = powerlaw_fit(N, 2.0 * N**0.37, 0.01 * N**0.37)
+    assert f.params["s"] == pytest.approx(0.37, abs=1e-12) and f.params["A"] == pytest.approx(2.0, rel=1e-12)
+    # sigma(log y) = 0.005 at every point: err(s) = 0.005 / sqrt(sum (log N - mean)^2).
+    lx = np.log(N)
+    assert f.errors["s"] == pytest.approx(0.005 / math.sqrt(np.sum((lx - lx.mean()) ** 2)), rel=1e-9)
+    g = powerlaw_fit(N[:1], N[:1], N[:1])
+    assert not g.ok and "need 2" in g.reason
+
+
+def test_powerlaw_fit_noise_within_error():
+    rng = np.random.default_rng(5)
+    N = np.array([64.0, 256, 1024, 4096, 16384])
+    y = 3.0 * N**0.5 * (1 + 0.05 * rng.standard_normal(N.size))
+    f = powerlaw_fit(N, y, 0.05 * y)
+    assert abs(f.params["s"] - 0.5) < 3 * f.errors["s"]
+
+
+def test_rc_fit_recovers_shift_law():
+    N = np.array([64.0, 256, 1024, 4096, 16384])
+    xc = 0.6 - 0.5 * N**-0.4
+    f = rc_fit(N, xc, np.full(N.size, 1e-4))
+    assert f.params["x_inf"] == pytest.approx(0.6, abs=1e-6)
+    assert f.params["b"] == pytest.approx(0.4, abs=1e-4) and f.params["A"] == pytest.approx(0.5, abs=1e-4)
+    assert not rc_fit(N[:2], xc[:2], np.full(2, 1e-4)).ok
+
+
+def _model_curves(a: float, c: float, noise: float = 0.0, seed: int = 0) -> list[Curve]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for L in (8, 16, 32, 64):
+        N = L * L
+        xc = 0.6 - 0.5 / math.sqrt(N)
+        x = np.linspace(0.3, 0.9, 31)
+        u = (x - xc) / x * N**c
+        chi = N**a / (1 + u**2)
+        err = 0.03 * chi
+        out.append(Curve(N, x, chi * (1 + noise * rng.standard_normal(x.size)), err, xc))
+    return out
+
+
+def test_collapse_recovers_exponents_noise_free():
+    cv = _model_curves(0.5, 0.25)
+    q_true, _ = collapse_quality(cv, 0.5, 0.25)
+    assert q_true < 0.05 and collapse_quality(cv, 0.6, 0.25)[0] > 20 * q_true
+    col = collapse(cv, (0.4, 0.35))
+    assert col.a == pytest.approx(0.5, abs=2e-3) and col.c == pytest.approx(0.25, abs=2e-3)
+
+
+def test_collapse_needs_two_curves():
+    col = collapse(_model_curves(0.5, 0.25)[:1], (0.5, 0.25))
+    assert math.isnan(col.a) and "need 2" in col.reason
+
+
+def test_overshoot_rule_planted_bump_and_flat_curve():
+    g = np.linspace(0, 1, 51)
+    rng = np.random.default_rng(1)
+    base = 0.5 * (1 - np.exp(-g / 0.1))
+    flat = base + 0.01 * rng.standard_normal((40, g.size))
+    bump = flat + 0.15 * np.exp(-0.5 * ((g - 0.2) / 0.05) ** 2)
+    o = overshoot(bump)
+    m = base + 0.15 * np.exp(-0.5 * ((g - 0.2) / 0.05) ** 2)
+    expected = m.max() - base[40:].mean()  # noise-free O
+    assert o.overshoots and o.size == pytest.approx(expected, abs=4 * o.se)
+    assert o.k_star == int(np.argmax(m))
+    # Plateau window: the last ceil(0.2 * 51) = 11 grid points.
+    assert o.window_start == 40
+    assert not overshoot(flat).overshoots
+    with pytest.raises(ValueError, match="plateau_fraction"):
+        overshoot(flat, plateau_fraction=1.5)
+
+
+def test_overshoot_onset_is_largest_overshooting_x():
+    x = np.array([0.1, 0.2, 0.3, 0.4])
+    on = overshoot_onset(x, np.array([True, True, False, False]))
+    assert on.x_o == 0.2 and on.x_upper == 0.3 and on.reason == ""
+    assert math.isnan(overshoot_onset(x, np.zeros(4, bool)).x_o)
+    assert "at least" in overshoot_onset(x, np.ones(4, bool)).reason
+
+
+def test_subsample_sizes_geometric_end_at_n():
+    k = subsample_sizes(400)
+    assert k[0] == 4 and k[-1] == 400 and np.all(np.diff(k) > 0)
+    assert subsample_sizes(1).size == 0 and list(subsample_sizes(3)) == [3]
