@@ -1,0 +1,429 @@
+"""hpcepm-campaign under real mpirun: determinism over -n, kill -9 and SIGTERM/SIGUSR1 resume, extension,
+refusal of a changed model, CLI validation (exit 2, nothing created), --status."""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import re
+import shutil
+import signal
+import time
+from pathlib import Path
+
+import h5py
+import mpi_helpers as mh
+import numpy as np
+import pytest
+
+from hpcepm import campaign
+from hpcepm import store as st
+
+pytestmark = pytest.mark.skipif(not mh.have_mpirun(), reason="mpirun not installed")
+
+SMOKE = (mh.REPO / "jobs" / "smoke.yaml").read_text()
+# Columns that must be bitwise equal whatever -n, the order or interruptions (not wall/cpu/rank/host).
+MUST = ("dim", "L", "R", "M", "sample", "seed_key", "status", "threads", "triggers", "steps", "events",
+        "fft_steps", "sparse_steps", "residual_mean_stress", "residual_line_means", "fft_switch")
+MEDIUM = """name: medium
+variant: standard
+seed: 11
+gamma_max: 1.0
+dgamma: 0.02
+threads: 1
+output: {output}
+ensembles:
+  - dim: 2
+    L: [8, 16, 32]
+    R: {R}
+    samples: {samples}
+"""
+# Two tasks of a few seconds each: long enough to be signalled mid-run.
+LONG = """name: long
+variant: standard
+seed: 7
+gamma_max: 3.0
+dgamma: 0.02
+threads: 1
+output: {output}
+ensembles:
+  - dim: 2
+    L: [192]
+    R: [0.5]
+    samples: 2
+"""
+
+
+def smoke_job(d: Path, output: str = "out.h5", **repl: str) -> Path:
+    text = re.sub(r"^output: .*$", f"output: {output}", SMOKE, flags=re.M)
+    for old, new in repl.items():
+        text = text.replace(old, new)
+    d.mkdir(parents=True, exist_ok=True)
+    p = d / "job.yaml"
+    p.write_text(text)
+    return p
+
+
+def write(d: Path, text: str, name: str = "job.yaml") -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    (d / name).write_text(text)
+    return d / name
+
+
+def rows_by_key(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Per task key, the MUST columns and every obs/* entry of that row."""
+    with h5py.File(path, "r") as f:
+        cols = {f"tasks/{c}": f["tasks"][c][...] for c in MUST}
+        cols.update({f"obs/{k}": f["obs"][k][...] for k in f["obs"]})
+        keys = st._file_keys(f)
+    return {k: {c: v[i] for c, v in cols.items()} for i, k in enumerate(keys)}
+
+
+def assert_rows_equal(a: Path, b: Path, keys=None) -> None:
+    ra, rb = rows_by_key(a), rows_by_key(b)
+    keys = set(ra) if keys is None else set(keys)
+    assert keys <= set(rb)
+    for k in sorted(keys):
+        for c in ra[k]:
+            assert ra[k][c].tobytes() == rb[k][c].tobytes(), f"{k} {c}: {ra[k][c]} != {rb[k][c]}"
+
+
+def ok(r) -> str:
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r.stdout + r.stderr
+
+
+@pytest.fixture(scope="module")
+def smoke_ref(tmp_path_factory) -> Path:
+    """The smoke job run by one plain process (no mpirun)."""
+    d = tmp_path_factory.mktemp("smoke_ref")
+    ok(mh.run_campaign(None, str(smoke_job(d))))
+    return d / "out.h5"
+
+
+@pytest.fixture(scope="module")
+def medium_ref(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("medium_ref")
+    ok(mh.run_campaign(None, str(write(d, MEDIUM.format(output="ref.h5", R="[0.3, 0.6, 0.9]", samples=4)))))
+    return d / "ref.h5"
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n, extra", [(1, {}), (2, {}), (3, {}), (3, {"HPCEPM_SERIAL_WRITER": "1"})],
+                         ids=["n1", "n2", "n3", "n3-rank0-writer"])
+def test_rows_bitwise_equal_for_any_n(tmp_path, smoke_ref, n, extra):
+    job = smoke_job(tmp_path)
+    log = ok(mh.run_campaign(n, str(job), **extra))
+    out = tmp_path / "out.h5"
+    assert_rows_equal(smoke_ref, out)
+    t = st.read_table(out)
+    assert (t["tasks/status"] == st.DONE).all() and (t["tasks/attempts"] == 1).all()
+    ranks = set(t["tasks/rank"].tolist())
+    assert ranks == {0} if n == 1 else ranks <= set(range(1, n))
+    assert (t["tasks/host"] != b"").all() and (t["tasks/wall_s"] > 0).all()
+    if extra:
+        assert "rank 0 writes every row" in log
+    with h5py.File(out, "r") as f:
+        v = f.attrs["versions"]
+        assert '"mpi_library":"Open MPI' in v or '"mpi_library":"' in v
+    assert not (tmp_path / "out.h5.ckpt").exists()
+
+
+def test_status_output(smoke_ref, capsys):
+    assert campaign.main(["--status", str(smoke_ref)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith(f"{smoke_ref}: job 'smoke'")
+    assert out[1].split() == ["D", "L", "total", "done", "pending", "checkpointed", "failed", "ckpt_files"]
+    assert out[2].split() == ["2", "8", "6", "6", "0", "0", "0", "0"]
+    assert out[3].split() == ["2", "12", "6", "6", "0", "0", "0", "0"]
+    assert out[4].split() == ["all", "12", "12", "0", "0", "0", "0"]
+
+
+def test_status_errors(tmp_path, capsys):
+    assert campaign.main(["--status", str(tmp_path / "missing.h5")]) == 2
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"junk")
+    assert campaign.main(["--status", str(junk)]) == 2
+    err = capsys.readouterr().err
+    assert "no such file" in err and "not a readable result file" in err
+
+
+def test_shard_output_convention():
+    """shard i of n writes <stem>.shard{i}of{n}<suffix>."""
+    assert campaign.shard_output("/a/results.h5", 0, 4) == Path("/a/results.shard0of4.h5")
+
+
+@pytest.mark.mpi
+def test_shards_cover_the_job(tmp_path, smoke_ref):
+    job = smoke_job(tmp_path)
+    for i in range(2):
+        ok(mh.run_campaign(None, str(job), "--shard", f"{i}/2"))
+    a, b = rows_by_key(tmp_path / "out.shard0of2.h5"), rows_by_key(tmp_path / "out.shard1of2.h5")
+    assert not set(a) & set(b) and len(a) + len(b) == 12 and abs(len(a) - len(b)) <= 1
+    assert_rows_equal(tmp_path / "out.shard0of2.h5", smoke_ref)
+    assert_rows_equal(tmp_path / "out.shard1of2.h5", smoke_ref)
+    assert not (tmp_path / "out.h5").exists()
+
+
+BAD_JOBS = {
+    "unknown key": ("samples: 2", "sampels: 2", "sampels"),
+    "wrong type": ("L: [8, 12]", "L: [8, twelve]", "L"),
+    "out of range": ("R: [0.3, 0.6, 0.9]", "R: [-0.3, 0.6]", "R"),
+    "bad grid": ("dgamma: 0.02", "dgamma: 0.07", "gamma_max"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_JOBS))
+def test_invalid_job_exits_2_and_creates_nothing(tmp_path, case):
+    old, new, key = BAD_JOBS[case]
+    job = smoke_job(tmp_path, **{old: new})
+    assert new in job.read_text()
+    r = mh.run_campaign(None, str(job))
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "hpcepm-campaign: error:" in r.stderr and key in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["job.yaml"]
+
+
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        ([], "job file is required"),
+        (["{d}/nonexistent.yaml"], "nonexistent.yaml"),
+        (["{job}", "--shard", "2/2"], "shard"),
+        (["{job}", "--shard", "one/2"], "shard"),
+        (["{job}", "--log-every", "0"], "--log-every"),
+        (["{job}", "--log-every", "soon"], "--log-every"),
+        (["{job}", "--status", "{d}/x.h5"], "--status"),
+        (["{job}", "--bogus"], "--bogus"),
+    ],
+    ids=["no-job", "missing-job", "shard-range", "shard-syntax", "log-every-0", "log-every-type",
+         "status-and-job", "unknown-option"],
+)
+def test_bad_command_line_exits_2_and_creates_nothing(tmp_path, args, msg):
+    job = smoke_job(tmp_path)
+    argv = [a.format(d=tmp_path, job=job) for a in args]
+    r = mh.run_campaign(None, *argv)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert msg in r.stderr and "error" in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["job.yaml"]
+
+
+@pytest.mark.mpi
+def test_invalid_job_under_mpirun_exits_2_once(tmp_path):
+    job = smoke_job(tmp_path, **{"samples: 2": "sampels: 2"})
+    r = mh.run_campaign(2, str(job))
+    assert r.returncode == 2
+    assert r.stderr.count("hpcepm-campaign: error:") == 1  # rank 0 speaks for all
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["job.yaml"]
+
+
+@pytest.mark.mpi
+def test_changed_model_is_refused_untouched(tmp_path, smoke_ref):
+    out = tmp_path / "out.h5"
+    shutil.copy2(smoke_ref, out)
+    data, mtime = out.read_bytes(), out.stat().st_mtime_ns
+    for n, change in ((None, {"seed: 20220421": "seed: 1"}), (2, {"dgamma: 0.02": "dgamma: 0.01"})):
+        job = smoke_job(tmp_path, **change)
+        r = mh.run_campaign(n, str(job))
+        assert r.returncode == 2, r.stdout + r.stderr
+        assert "another model" in r.stderr and "job_hash" in r.stderr
+        assert out.read_bytes() == data and out.stat().st_mtime_ns == mtime
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["job.yaml", "out.h5"]
+
+
+@pytest.mark.mpi
+def test_extension_appends_rows_and_keeps_old_ones(tmp_path, medium_ref):
+    small = write(tmp_path, MEDIUM.format(output="out.h5", R="[0.3, 0.9]", samples=2))
+    ok(mh.run_campaign(2, str(small)))
+    out = tmp_path / "out.h5"
+    before = st.read_table(out)
+    n0 = before["tasks/status"].shape[0]
+    full = write(tmp_path, MEDIUM.format(output="out.h5", R="[0.3, 0.6, 0.9]", samples=4))
+    log = ok(mh.run_campaign(3, str(full)))
+    assert f"by {36 - n0} new task(s)" in log
+    after = st.read_table(out)
+    assert after["tasks/status"].shape[0] == 36 and (after["tasks/status"] == st.DONE).all()
+    for k, v in before.items():  # the old rows are untouched, timings and hosts included
+        if k != "grid/gamma":
+            assert after[k][:n0].tobytes() == v.tobytes(), k
+    assert (after["tasks/attempts"] == 1).all()
+    assert_rows_equal(medium_ref, out)
+
+
+def _done_count(out: Path) -> int:
+    try:
+        with h5py.File(out, "r", locking=False) as f:
+            return int((f["tasks/status"][:] == st.DONE).sum())
+    except (OSError, KeyError):
+        return 0
+
+
+@pytest.mark.mpi
+@pytest.mark.slow
+def test_kill9_of_whole_mpirun_then_resume(tmp_path, medium_ref):
+    """kill -9 of every process of the run at seeded random moments (first during start-up/creation,
+    then after a random number of further rows); after each the file opens and its done rows equal the
+    uninterrupted run; a rerun completes it bitwise equal."""
+    job = write(tmp_path, MEDIUM.format(output="out.h5", R="[0.3, 0.6, 0.9]", samples=4))
+    out = tmp_path / "out.h5"
+    rng = random.Random(20260421)
+    ref = rows_by_key(medium_ref)
+    done_counts = []
+    for attempt in range(3):
+        before = _done_count(out) if out.exists() else 0
+        proc = mh.start_campaign(3, str(job), log=tmp_path / f"kill{attempt}.log")
+        if attempt == 0:
+            time.sleep(rng.uniform(0.2, 1.2))
+        else:
+            target = before + rng.randint(1, max(1, (36 - before) // 2))
+            while proc.poll() is None and _done_count(out) < target:
+                time.sleep(0.005)
+        mh.kill_all(proc, signal.SIGKILL)
+        mh.wait_gone(proc)
+        if out.exists():
+            rows = rows_by_key(out)
+            done = [k for k, r in rows.items() if r["tasks/status"] == st.DONE]
+            for k in done:
+                for c, v in rows[k].items():
+                    assert v.tobytes() == ref[k][c].tobytes(), (k, c)
+            done_counts.append(len(done))
+    print("done rows after each kill:", done_counts)
+    assert any(0 < d < 36 for d in done_counts), done_counts  # a kill landed mid-run
+    log = ok(mh.run_campaign(2, str(job)))
+    assert "finished:" in log
+    assert_rows_equal(medium_ref, out)
+
+
+def _wait_started(out: Path, proc, attempt: int, timeout: float = 60) -> None:
+    """Wait until every task of `out` not done yet has started its `attempt`-th run."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        assert proc.poll() is None, "the run ended before it was signalled"
+        if out.exists():
+            try:
+                with h5py.File(out, "r", locking=False) as f:
+                    todo = f["tasks/status"][:] != st.DONE
+                    if (f["tasks/attempts"][:][todo] >= attempt).all():
+                        return
+            except (OSError, KeyError):
+                pass
+        time.sleep(0.05)
+    raise AssertionError("tasks did not start")
+
+
+@pytest.mark.mpi
+@pytest.mark.slow
+def test_signals_checkpoint_and_resume(tmp_path):
+    """SIGTERM to the ranks (what srun does) and SIGUSR1 to mpirun (forwarded) mid-task: exit 3 soon,
+    checkpoints on disk, status 3; each rerun resumes from them; the end result equals an uninterrupted
+    run; the master does not spin; a second campaign on the same output is refused meanwhile."""
+    ref_dir = tmp_path / "ref"
+    ok(mh.run_campaign(None, str(write(ref_dir, LONG.format(output="ref.h5")))))
+    job = write(tmp_path, LONG.format(output="out.h5"))
+    out = tmp_path / "out.h5"
+    ckpt = tmp_path / "out.h5.ckpt"
+    for attempt, how in ((1, "ranks"), (2, "mpirun")):
+        proc = mh.start_campaign(3, str(job), log=tmp_path / f"run{attempt}.log")
+        _wait_started(out, proc, attempt)
+        if attempt == 1:  # a second campaign on the same output is refused while this one runs
+            r = mh.run_campaign(None, str(job))
+            assert r.returncode == 2 and "in use by another campaign" in r.stderr, r.stderr
+        else:
+            time.sleep(0.3)
+        t0 = time.monotonic()
+        if how == "ranks":
+            for pid in mh.rank_pids(proc):
+                os.kill(pid, signal.SIGTERM)
+        else:
+            proc.send_signal(signal.SIGUSR1)
+        rc = mh.wait_gone(proc)
+        took = time.monotonic() - t0
+        log = (tmp_path / f"run{attempt}.log").read_text()
+        assert rc == campaign.EXIT_INTERRUPTED, log
+        assert took < 15, log
+        assert "checkpoint saved" in log and "rerun the same command" in log
+        if attempt == 2:
+            assert "from its checkpoint" in log
+        t = st.read_table(out)
+        saved = st.checkpoint_keys(out)
+        assert len(saved) >= 1 and (t["tasks/status"] == st.CHECKPOINTED).sum() == len(saved)
+        assert (t["tasks/status"] != st.PENDING).all()
+        lines = st.format_summary(st.summary(out)).splitlines()
+        assert lines[2].split()[-1] == str(len(saved))
+    r = mh.run_campaign(2, str(job))
+    log = ok(r)
+    m = re.search(r"\((\d+) resumed from checkpoints\)", log)
+    assert m and int(m.group(1)) == len(saved), log
+    assert log.count("from its checkpoint at gamma=") == len(saved)
+    assert_rows_equal(ref_dir / "ref.h5", out)
+    assert not ckpt.exists()
+    t = st.read_table(out)
+    assert (t["tasks/attempts"] >= 2).any() and (t["tasks/status"] == st.DONE).all()
+    cpu = re.search(r"master CPU ([\d.e+-]+) s of ([\d.e+-]+) s wall", log)
+    assert cpu and float(cpu.group(1)) < 0.1 * float(cpu.group(2)) + 0.2, log
+    assert math.isfinite(float(cpu.group(2)))
+
+
+@pytest.mark.mpi
+def test_failed_tasks_exit_1_and_are_retried(tmp_path):
+    """An engine error fails its task (status 2, exit 1), not the campaign; a rerun retries it."""
+    job = smoke_job(tmp_path, **{"threads: 1": "threads: 1\nmax_avalanche_steps: 1"})
+    for attempt, n in ((1, None), (2, 2)):
+        r = mh.run_campaign(n, str(job))
+        assert r.returncode == campaign.EXIT_FAILED, r.stdout + r.stderr
+        assert "runaway avalanche" in r.stderr and "12 task(s) failed" in r.stderr
+        t = st.read_table(tmp_path / "out.h5")
+        assert (t["tasks/status"] == st.FAILED).all() and (t["tasks/attempts"] == attempt).all()
+
+
+def test_progress_rate_and_eta_convention():
+    """rate = tasks done this run / elapsed; ETA = elapsed * cost left / cost done this run."""
+    p = campaign.Progress(total={(2, 8): 4, (2, 16): 2}, done={(2, 8): 1}, cost_left=10.0, every_s=10,
+                          tty=False, start=100.0)
+    assert p.line(now=101.0).startswith("1/6 done (17%), 0 samples/s, ETA ?")
+    p.task_done((2, 16), 2.0)
+    p.task_done((2, 8), 2.0)
+    # 2 tasks in 40 s; cost 6 left after 4 done -> 60 s
+    assert p.line(now=140.0) == "3/6 done (50%), 0.05 samples/s, ETA 1:00 | L=8:2/4 L=16:1/2"
+    p.total[(3, 8)] = 1
+    assert "| 2D L=8:2/4 2D L=16:1/2 3D L=8:0/1" in p.line(now=140.0)
+    assert campaign._hms(3725) == "1:02:05"
+
+
+def test_unusable_checkpoint_is_dropped(tmp_path, smoke_ref):
+    """A checkpoint the engine cannot load (another engine version...) restarts the task from scratch."""
+    from hpcepm.job import load_job
+
+    job = smoke_job(tmp_path)
+    j = load_job(job)
+    task = j.tasks()[0]
+    st.save_checkpoint(tmp_path / "out.h5", task.key, {"junk": np.zeros(3)}, j.model_hash())
+    log = ok(mh.run_campaign(None, str(job)))
+    assert f"checkpoint of {task.key_str} unusable" in log and "(0 resumed from checkpoints)" in log
+    assert_rows_equal(smoke_ref, tmp_path / "out.h5")
+    assert not (tmp_path / "out.h5.ckpt").exists()
+
+
+@pytest.mark.mpi
+def test_snapshots_and_avalanches_under_mpi(tmp_path):
+    """A job asking for snapshots and avalanche lists: workers write them (mpio), equal to the engine's."""
+    from hpcepm.engine import run
+    from hpcepm.job import load_job
+
+    job = smoke_job(tmp_path, **{"threads: 1": "threads: 1\nsnapshots: [0.2, 0.4]\navalanches: true"})
+    ok(mh.run_campaign(2, str(job)))
+    out = tmp_path / "out.h5"
+    tasks = load_job(job).tasks()
+    with h5py.File(out, "r") as f:
+        keys = st._file_keys(f)
+        sg = f["snapshots"]
+        np.testing.assert_array_equal(sg["gamma"][:], [0.2, 0.4])
+        for t in (tasks[0], tasks[-1]):
+            res = run(t.params, t.seed)
+            row = keys.index(t.key_str)
+            L = t.key[1]
+            rows = sg[f"rows_D2_L{L}"][:]
+            got = sg[f"counts_D2_L{L}"][int(np.nonzero(rows == row)[0][0])]
+            assert got.tobytes() == res.snapshot_counts.reshape(2, L * L).astype("i4").tobytes()
+            assert st.read_avalanches(out, t.key).tobytes() == res.avalanches.tobytes()

@@ -1,0 +1,391 @@
+"""The result file (hpcepm/store.py, docs/FORMAT.md), serial mode; the parallel mode is exercised by
+tests/test_campaign.py under real mpirun."""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from hpcepm import store as st
+from hpcepm.job import parse_job
+from hpcepm.sample import AVALANCHE_DTYPE, COUNTERS, Result
+
+JOB = """
+name: t
+variant: standard
+seed: 5
+gamma_max: 0.1
+dgamma: 0.02
+output: out.h5
+{extra}
+ensembles:
+  - dim: 2
+    L: [8, 12]
+    R: {R}
+    samples: {samples}
+"""
+
+
+def make_job(tmp_path: Path, R="[0.3, 0.6]", samples=1, extra="", seed=5):
+    text = JOB.format(R=R, samples=samples, extra=extra).replace("seed: 5", f"seed: {seed}")
+    job = parse_job(text, tmp_path)
+    info = st.JobInfo(job.name, job.text, job.model_hash(), job.variant, job.seed)
+    return job, info, job.tasks()
+
+
+def fake_result(K1: int, value: float, snapshots: int = 0, L: int = 8, avalanches: bool = False) -> Result:
+    """A Result whose every number is derived from `value` (so a row's completeness can be checked)."""
+    return Result(
+        gamma=np.arange(K1) * 0.02, sigma=value + np.arange(K1, dtype=float), n=value / 10 + np.zeros(K1),
+        dsig_max=value + 0.1, gamma_at_dsig_max=value + 0.2, dn_max=value + 0.3, gamma_at_dn_max=value + 0.4,
+        counters={c: int(value) + j for j, c in enumerate(COUNTERS)}, wall_s=1.5, cpu_s=1.25,
+        residual_mean_stress=1e-15, residual_line_means=2e-15, fft_switch=7,
+        snapshot_gamma=np.zeros(snapshots),
+        snapshot_counts=(np.full((snapshots, L, L), int(value), dtype=np.int32) if snapshots else None),
+        avalanches=(np.array([(0.01, 3, 2, 0.5, 0.1)], dtype=AVALANCHE_DTYPE) if avalanches else None),
+    )
+
+
+def test_key_str_convention():
+    """key_str((dim, L, R, M, sample)) = tasks.key_string: "D2_L16_R0.5_s3", M shown only if not NaN."""
+    assert st.key_str((2, 16, 0.5, math.nan, 3)) == "D2_L16_R0.5_s3"
+    r = np.float64(0.1) + np.float64(0.2)
+    assert st.key_str((2, 16, r, math.nan, 0)) == "D2_L16_R0.30000000000000004_s0"
+    assert st.key_str((3, 8, 0.45, 1.25, 1)) == "D3_L8_R0.45_M1.25_s1"
+
+
+def test_grid_of_convention(tmp_path):
+    """grid gamma_k = k * dgamma, k = 0..K, K = round(gamma_max / dgamma)."""
+    _, _, tasks = make_job(tmp_path)
+    grid, dg = st.grid_of(tasks)
+    assert dg == 0.02
+    np.testing.assert_array_equal(grid, np.arange(6) * 0.02)
+    with pytest.raises(ValueError, match="tasks"):
+        st.grid_of([])
+
+
+def test_create_layout(tmp_path):
+    job, info, tasks = make_job(tmp_path)
+    path = tmp_path / "out.h5"
+    s = st.open_store(path, info, tasks)
+    assert s.created and set(s.rows) == {t.key_str for t in tasks}
+    s.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.h5"]  # no temporary left
+    with h5py.File(path, "r") as f:
+        a = f.attrs
+        assert a["format"] == "hpcepm-results" and a["format_version"] == 1
+        assert a["job_hash"] == job.model_hash() and a["job_yaml"] == job.text and a["job_name"] == "t"
+        assert a["variant"] == "standard" and a["seed"] == 5 and a["dgamma"] == 0.02
+        assert a["gamma_max"] == pytest.approx(0.1)
+        for k in ("hpcepm_version", "git_commit", "versions", "created", "updated"):
+            assert a[k], k
+        assert "numpy" in a["versions"] and "hdf5" in a["versions"]
+        assert len(a["created"]) == 20 and a["created"].endswith("Z")
+        T = len(tasks)
+        for g in ("tasks", "obs"):
+            for name, ds in f[g].items():
+                assert ds.shape[0] == T, name
+                assert ds.attrs["units"] is not None and ds.attrs["long_name"], name
+        gam = f["grid/gamma"]
+        assert gam.attrs["units"] == "strain" and h5py.h5ds.is_scale(gam.id)
+        np.testing.assert_array_equal(gam[:], np.arange(6) * 0.02)
+        for name in ("sigma", "n"):
+            ds = f["obs"][name]
+            assert ds.shape == (T, 6) and ds.dims[1][0] == gam
+            assert np.isnan(ds[:]).all()
+        assert (f["tasks/status"][:] == st.PENDING).all() and (f["tasks/attempts"][:] == 0).all()
+        np.testing.assert_array_equal(f["tasks/L"][:], [t.key[1] for t in tasks])
+        np.testing.assert_array_equal(f["tasks/R"][:], [t.key[2] for t in tasks])
+        np.testing.assert_array_equal(f["tasks/sample"][:], [t.key[4] for t in tasks])
+        assert np.isnan(f["tasks/M"][:]).all()
+        np.testing.assert_array_equal(f["tasks/seed_key"][:], [t.seed_key for t in tasks])
+        assert f["tasks/seed_key"].shape == (T, 5)
+        assert (f["tasks/threads"][:] == 1).all()
+        # early allocation: writing a row never allocates (a kill cannot leave half-written metadata)
+        dcpl = f["obs/sigma"].id.get_create_plist()
+        assert dcpl.get_alloc_time() == h5py.h5d.ALLOC_TIME_EARLY
+
+
+def test_write_result_status_last(tmp_path, monkeypatch):
+    """A row's data reaches the file before its status: at the first sync the status is still pending."""
+    _, info, tasks = make_job(tmp_path)
+    s = st.open_store(tmp_path / "out.h5", info, tasks)
+    seen = []
+    real_sync = st.ResultStore._sync
+
+    def spy(self):
+        real_sync(self)
+        seen.append((int(self._ds["tasks/status"][2]), float(self._ds["obs/sigma"][2, 3]),
+                     float(self._ds["obs/dn_max"][2])))
+
+    monkeypatch.setattr(st.ResultStore, "_sync", spy)
+    s.write_result(2, fake_result(6, 4.0), rank=3, host="nodeA")
+    assert seen == [(st.PENDING, 7.0, 4.3), (st.DONE, 7.0, 4.3)]
+    s.close()
+    t = st.read_table(tmp_path / "out.h5")
+    assert t["tasks/rank"][2] == 3 and t["tasks/host"][2] == b"nodeA" and t["tasks/fft_switch"][2] == 7
+    assert [t[f"tasks/{c}"][2] for c in COUNTERS] == [4, 5, 6, 7, 8]
+    assert t["tasks/wall_s"][2] == 1.5 and t["tasks/cpu_s"][2] == 1.25
+    assert t["obs/gamma_at_dsig_max"][2] == pytest.approx(4.2)
+    assert st.rows_done(tmp_path / "out.h5").tolist() == [2]
+    done = st.read_table(tmp_path / "out.h5", done_only=True)
+    assert done["obs/sigma"].shape == (1, 6) and done["grid/gamma"].shape == (6,)
+
+
+def test_shorter_curve_leaves_nan_tail(tmp_path):
+    _, info, tasks = make_job(tmp_path)
+    s = st.open_store(tmp_path / "out.h5", info, tasks)
+    s.write_result(0, fake_result(4, 1.0), rank=0, host="h")
+    s.close()
+    row = st.read_table(tmp_path / "out.h5")["obs/sigma"][0]
+    np.testing.assert_array_equal(row[:4], [1, 2, 3, 4])
+    assert np.isnan(row[4:]).all()
+
+
+def test_reopen_and_extension_keep_old_rows(tmp_path):
+    path = tmp_path / "out.h5"
+    _, info1, tasks1 = make_job(tmp_path, samples=1)
+    s = st.open_store(path, info1, tasks1)
+    for r in range(len(tasks1)):
+        s.write_result(r, fake_result(6, 10.0 + r), rank=1, host="h")
+    s.close()
+    before = st.read_table(path)
+    s = st.open_store(path, info1, tasks1)  # same job: nothing to do
+    assert not s.created and s.extended == 0 and (s.status == st.DONE).all()
+    s.close()
+    job2, info2, tasks2 = make_job(tmp_path, R="[0.3, 0.45, 0.6]", samples=2)
+    assert info2.model_hash == info1.model_hash
+    s = st.open_store(path, info2, tasks2)
+    assert s.extended == len(tasks2) - len(tasks1)
+    old = {t.key_str for t in tasks1}
+    for t in tasks1:  # old keys keep their rows
+        assert s.rows[t.key_str] == [u.key_str for u in tasks1].index(t.key_str)
+    new_rows = [s.rows[t.key_str] for t in tasks2 if t.key_str not in old]
+    assert new_rows == list(range(len(tasks1), len(tasks2)))  # appended in Job.tasks() order
+    s.write_result(new_rows[0], fake_result(6, 99.0), rank=1, host="h")
+    s.close()
+    after = st.read_table(path)
+    n = len(tasks1)
+    for k, v in before.items():
+        if k != "grid/gamma":
+            assert after[k][:n].tobytes() == v.tobytes(), k
+    assert after["tasks/status"][n:].tolist() == [st.DONE] + [st.PENDING] * (len(tasks2) - n - 1)
+    with h5py.File(path, "r") as f:
+        assert f.attrs["job_yaml"] == job2.text
+    assert not (tmp_path / "out.h5.tmp-extend").exists()
+
+
+def test_refuses_other_model_and_leaves_file_untouched(tmp_path):
+    path = tmp_path / "out.h5"
+    _, info, tasks = make_job(tmp_path)
+    st.open_store(path, info, tasks).close()
+    data, mtime = path.read_bytes(), path.stat().st_mtime_ns
+    _, info_b, tasks_b = make_job(tmp_path, seed=6)
+    with pytest.raises(st.StoreError, match="job_hash"):
+        st.open_store(path, info_b, tasks_b)
+    with pytest.raises(st.StoreError, match="another model"):
+        st.check_compatible(path, info_b, tasks_b)
+    assert path.read_bytes() == data and path.stat().st_mtime_ns == mtime
+
+
+def test_refuses_foreign_files(tmp_path):
+    _, info, tasks = make_job(tmp_path)
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"not hdf5")
+    with pytest.raises(st.StoreError, match="not a readable HDF5"):
+        st.open_store(junk, info, tasks)
+    assert junk.read_bytes() == b"not hdf5"
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f.attrs["format"] = "something-else"
+    with pytest.raises(st.StoreError, match="not an hpcepm-results file"):
+        st.open_store(other, info, tasks)
+    with pytest.raises(st.StoreError):
+        st.summary(other)
+
+
+def test_stale_temporaries_are_removed(tmp_path):
+    _, info, tasks = make_job(tmp_path)
+    for suffix in (".tmp-create", ".tmp-extend"):
+        (tmp_path / f"out.h5{suffix}").write_bytes(b"half a file")
+    st.open_store(tmp_path / "out.h5", info, tasks).close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.h5"]
+
+
+def test_checkpoint_roundtrip(tmp_path):
+    out = tmp_path / "out.h5"
+    key = (2, 8, 0.3, math.nan, 1)
+    state = {"sigma": np.arange(5.0), "gamma": np.array(0.25), "rng": np.array([1, 2], dtype=np.uint64)}
+    p = st.save_checkpoint(out, key, state, "abc")
+    assert p == tmp_path / "out.h5.ckpt" / "D2_L8_R0.3_s1.npz"
+    assert [q.name for q in p.parent.iterdir()] == [p.name]  # no temporary left
+    got = st.load_checkpoint(out, key, "abc")
+    assert got.keys() == state.keys()
+    for k in state:
+        assert got[k].dtype == state[k].dtype and got[k].tobytes() == state[k].tobytes()
+    assert st.load_checkpoint(out, key, "other-hash") is None  # another model's state is never used
+    assert st.load_checkpoint(out, (2, 8, 0.3, math.nan, 2), "abc") is None
+    assert st.checkpoint_keys(out) == {"D2_L8_R0.3_s1"}
+    st.remove_checkpoint(out, key)
+    assert st.load_checkpoint(out, key, "abc") is None and st.checkpoint_keys(out) == set()
+    with pytest.raises(ValueError, match="reserved"):
+        st.save_checkpoint(out, key, {"_hpcepm_key": np.zeros(1)}, "abc")
+
+
+def test_summary_counts(tmp_path):
+    path = tmp_path / "out.h5"
+    _, info, tasks = make_job(tmp_path, samples=2)
+    s = st.open_store(path, info, tasks)
+    L = [t.key[1] for t in tasks]
+    rows8 = [i for i, x in enumerate(L) if x == 8]
+    rows12 = [i for i, x in enumerate(L) if x == 12]
+    s.write_result(rows8[0], fake_result(6, 1.0), rank=1, host="n1")
+    s.write_result(rows12[0], fake_result(6, 1.0), rank=2, host="n2")
+    s.write_status(rows12[1], st.CHECKPOINTED)
+    s.write_status(rows12[2], st.FAILED)
+    s.close()
+    st.save_checkpoint(path, tasks[rows12[1]].key, {"x": np.zeros(1)}, info.model_hash)
+    sm = st.summary(path)
+    assert sm.rows[(2, 8)] == {"total": 4, "done": 1, "pending": 3, "failed": 0, "checkpointed": 0,
+                               "ckpt_files": 0}
+    assert sm.rows[(2, 12)] == {"total": 4, "done": 1, "pending": 1, "failed": 1, "checkpointed": 1,
+                                "ckpt_files": 1}
+    assert sm.hosts == ["n1", "n2"] and sm.total["done"] == 2
+    text = st.format_summary(sm)
+    lines = text.splitlines()
+    assert lines[2].split() == ["2", "8", "4", "1", "3", "0", "0", "0"]
+    assert lines[3].split() == ["2", "12", "4", "1", "1", "1", "1", "1"]
+    assert lines[4].split() == ["all", "8", "2", "4", "1", "1", "1"]
+
+
+def test_snapshots_and_avalanches(tmp_path):
+    path = tmp_path / "out.h5"
+    _, info, tasks = make_job(tmp_path, extra="snapshots: [0.02, 0.06]\navalanches: true")
+    s = st.open_store(path, info, tasks)
+    r = next(i for i, t in enumerate(tasks) if t.key[1] == 12)
+    s.write_result(r, fake_result(6, 3.0, snapshots=2, L=12, avalanches=True), rank=1, host="h")
+    s.close()
+    with h5py.File(path, "r") as f:
+        sg = f["snapshots"]
+        np.testing.assert_array_equal(sg["gamma"][:], [0.02, 0.06])
+        rows = sg["rows_D2_L12"][:]
+        assert sg["counts_D2_L12"].shape == (len(rows), 2, 144)
+        j = int(np.nonzero(rows == r)[0][0])
+        assert (sg["counts_D2_L12"][j] == 3).all()
+        assert (sg["counts_D2_L12"][(j + 1) % len(rows)] == -1).all()
+        assert sorted(rows.tolist() + sg["rows_D2_L8"][:].tolist()) == list(range(len(tasks)))
+    av = st.read_avalanches(path, tasks[r].key)
+    assert av.dtype == AVALANCHE_DTYPE and av["events"].tolist() == [3]
+
+
+WRITER = textwrap.dedent("""
+    import sys, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_store import make_job, fake_result
+    from pathlib import Path
+    from hpcepm import store as st
+    tmp = Path({tmp!r})
+    _, info, tasks = make_job(tmp, samples=60)
+    s = st.open_store(tmp / "out.h5", info, tasks)
+    print("open", flush=True)
+    for r in range(len(tasks)):
+        s.write_attempt(r, 1)
+        s.write_result(r, fake_result(6, float(r)), rank=1, host="h")
+    s.close()
+""")
+
+
+def _check_done_rows_complete(path: Path) -> int:
+    with h5py.File(path, "r") as f:
+        status = f["tasks/status"][:]
+        done = np.nonzero(status == st.DONE)[0]
+        sigma, dn = f["obs/sigma"][:], f["obs/dn_max"][:]
+        events = f["tasks/events"][:]
+        for r in done:
+            np.testing.assert_array_equal(sigma[r], r + np.arange(6.0))
+            assert dn[r] == r + 0.3 and events[r] == r + 2
+        assert set(np.unique(status)) <= {st.PENDING, st.DONE}
+    return len(done)
+
+
+def test_kill9_during_writes_leaves_done_rows_complete(tmp_path):
+    """kill -9 of a serial writer at random moments (seeded): the file opens, every done row is whole."""
+    rng = random.Random(1234)
+    script = WRITER.format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
+    counts = []
+    for _ in range(3):
+        for p in tmp_path.iterdir():
+            p.unlink()
+        proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "open"
+        time.sleep(rng.uniform(0.0, 0.1))
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        counts.append(_check_done_rows_complete(tmp_path / "out.h5"))
+        _, info, tasks = make_job(tmp_path, samples=60)
+        st.open_store(tmp_path / "out.h5", info, tasks).close()  # and it can be resumed
+    print("done rows at the kills:", counts, "of", len(tasks))
+    assert min(counts) < len(tasks)  # a kill did land mid-run
+
+
+def test_kill9_during_creation_leaves_no_broken_file(tmp_path):
+    """A kill while the file is being created leaves either no output or a complete one."""
+    script = WRITER.format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
+    rng = random.Random(99)
+    for _ in range(3):
+        for p in tmp_path.iterdir():
+            p.unlink()
+        proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL)
+        t0 = time.monotonic()
+        while not list(tmp_path.glob("out.h5*")) and time.monotonic() - t0 < 30:
+            time.sleep(0.001)
+        time.sleep(rng.uniform(0.0, 0.01))
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        if (tmp_path / "out.h5").exists():
+            _check_done_rows_complete(tmp_path / "out.h5")
+        _, info, tasks = make_job(tmp_path, samples=60)
+        st.open_store(tmp_path / "out.h5", info, tasks).close()
+        assert not (tmp_path / "out.h5.tmp-create").exists()
+
+
+def test_lock_output_is_exclusive(tmp_path):
+    out = tmp_path / "sub" / "out.h5"
+    held = st.lock_output(out)
+    assert "pid" in (tmp_path / "sub" / "out.h5.lock").read_text()
+    with pytest.raises(st.StoreError, match="in use by another campaign"):
+        st.lock_output(out)
+    held.close()
+    st.lock_output(out).close()  # free again once the holder is gone
+
+
+def test_provenance_times_are_fixed_width_utc():
+    """utc_now() = %Y-%m-%dT%H:%M:%SZ, always 20 characters (rewritten in place in the file)."""
+    from hpcepm import provenance
+
+    now = provenance.utc_now()
+    assert len(now) == 20 and now.endswith("Z")
+    assert time.strptime(now, provenance.TIME_FORMAT)
+
+
+def test_provenance_git_commit_and_versions(tmp_path):
+    from hpcepm import provenance
+
+    commit = provenance.git_commit()
+    assert commit == "unknown" or len(commit.split("+")[0]) == 40
+    assert provenance.git_commit(tmp_path) == "unknown"
+    v = provenance.versions()
+    for k in ("hpcepm", "python", "numpy", "pyfftw", "numba", "h5py", "hdf5", "mpi4py", "mpi_library"):
+        assert v[k], k
+    assert v["hdf5"] == h5py.version.hdf5_version
