@@ -57,7 +57,9 @@ class SampleParams:
             raise ValueError(f"R must be a finite number > 0, got {self.R!r}")
         if self.variant == "random_thresholds":
             if self.M is None or not _finite(self.M) or self.M <= 0:
-                raise ValueError(f"M must be a finite number > 0 for variant random_thresholds, got {self.M!r}")
+                raise ValueError(
+                    f"M must be a finite number > 0 for variant random_thresholds, got {self.M!r}"
+                )
         elif self.M is not None:
             raise ValueError(f"M is only used by variant random_thresholds, got M={self.M!r}")
         if not _finite(self.dgamma) or self.dgamma <= 0:
@@ -67,11 +69,17 @@ class SampleParams:
         ratio = self.gamma_max / self.dgamma
         if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
             raise ValueError(f"gamma_max ({self.gamma_max}) must be a multiple of dgamma ({self.dgamma})")
-        if isinstance(self.threads, bool) or not isinstance(self.threads, (int, np.integer)) or self.threads < 1:
+        if (
+            isinstance(self.threads, bool)
+            or not isinstance(self.threads, (int, np.integer))
+            or self.threads < 1
+        ):
             raise ValueError(f"threads must be an integer >= 1, got {self.threads!r}")
         snaps = tuple(float(s) for s in self.snapshots)
         if any(not (0.0 <= s <= self.gamma_max) for s in snaps) or list(snaps) != sorted(set(snaps)):
-            raise ValueError(f"snapshots must be increasing strains in [0, gamma_max], got {self.snapshots!r}")
+            raise ValueError(
+                f"snapshots must be increasing strains in [0, gamma_max], got {self.snapshots!r}"
+            )
         object.__setattr__(self, "snapshots", snaps)
         if self.max_avalanche_steps is not None and self.max_avalanche_steps < 1:
             raise ValueError(f"max_avalanche_steps must be >= 1, got {self.max_avalanche_steps!r}")
@@ -111,12 +119,12 @@ class SampleParams:
 
 
 def _finite(x: Any) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and math.isfinite(x)
+    return (
+        isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and math.isfinite(x)
+    )
 
 
-AVALANCHE_DTYPE = np.dtype(
-    [("gamma", "f8"), ("events", "i8"), ("sites", "i8"), ("dsig", "f8"), ("dn", "f8")]
-)
+AVALANCHE_DTYPE = np.dtype([("gamma", "f8"), ("events", "i8"), ("sites", "i8"), ("dsig", "f8"), ("dn", "f8")])
 COUNTERS = ("triggers", "steps", "events", "fft_steps", "sparse_steps")
 
 
@@ -126,7 +134,8 @@ class Result:
 
     dsig_max: largest avalanche stress drop Delta_sigma = (sum of the avalanche's increments) / N.
     dn_max: largest jump of n over one AQS step (one trigger and its avalanche).
-    n: max over all lines (2D rows/columns; 3D x-, y-, z-planes) of the fraction of sites yielded at least once.
+    n: max over all lines (2D rows/columns; 3D x-, y-, z-planes) of the fraction of sites yielded
+    at least once.
     counters: triggers, steps (avalanche steps, the trigger's own included), events (site yields),
     fft_steps, sparse_steps.
     residual_mean_stress: |mean(sigma) - (mean(sigma_0) + gamma - sum(d)/N)| at the end.
