@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 export OMPI_ALLOW_RUN_AS_ROOT ?= 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM ?= 1
 export OMPI_MCA_rmaps_base_oversubscribe ?= 1
-DEMO_JOB ?= jobs/2d.yaml
+DEMO_JOB ?= jobs/3d.yaml
 NP ?= 2
 PYTEST_ARGS ?=
 
@@ -22,12 +22,12 @@ test-fast: install
 	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
 
 demo: install
-	PATH=$(CURDIR)/$(BIN):$$PATH mpirun -n $(NP) $(BIN)/hpcepm-campaign $(DEMO_JOB)
+	PATH=$(CURDIR)/$(BIN):$$PATH mpirun -n $(NP) --bind-to none $(BIN)/hpcepm-campaign $(DEMO_JOB)
 	$(BIN)/hpcepm-analyze $$($(BIN)/python -c "import sys; from hpcepm.job import load_job; print(load_job(sys.argv[1]).output)" $(DEMO_JOB)) --out report/
 	@echo "report: report/report.md"
 
 lint: install
-	$(BIN)/ruff check hpcepm tests
+	$(BIN)/ruff check hpcepm tests benchmarks
 
 bench: install
 	$(BIN)/python -m hpcepm.bench

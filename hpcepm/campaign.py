@@ -1,4 +1,4 @@
-"""hpcepm-campaign: run a job's tasks over MPI into one result file (docs/campaign.md).
+"""hpcepm-campaign: run a job's tasks over MPI into one result file (README.md, "Running a campaign").
 
     mpirun -n P hpcepm-campaign JOB.yaml [--shard i/n] [--log-every S]
     hpcepm-campaign --status RESULTS.h5

@@ -1,4 +1,4 @@
-"""YAML job files: schema, defaults, validation (docs/jobs.md is the user reference).
+"""YAML job files: schema, defaults, validation (README.md "Job files" is the user reference).
 
 A job is validated completely before anything runs; every failure is a `JobError` (a ValueError) whose
 message starts with the key path, e.g. ``ensembles[1].R.step: must be > 0, got -0.1``.

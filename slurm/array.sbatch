@@ -58,7 +58,7 @@ trap 'forward USR1' USR1
 trap 'forward TERM' TERM
 case "$LAUNCH" in
   srun)   srun --cpus-per-task="${SLURM_CPUS_PER_TASK:-1}" hpcepm-campaign "$JOB" --shard "$I/$N" & ;;
-  mpirun) mpirun -n "${SLURM_NTASKS:-1}" hpcepm-campaign "$JOB" --shard "$I/$N" & ;;
+  mpirun) mpirun -n "${SLURM_NTASKS:-1}" --bind-to none hpcepm-campaign "$JOB" --shard "$I/$N" & ;;
   *)      echo "hpcepm: HPCEPM_LAUNCH must be srun or mpirun, got $LAUNCH" >&2; exit 2 ;;
 esac
 pid=$!
