@@ -1,7 +1,10 @@
 """Campaign throughput benchmark (issue 3): `python benchmarks/campaign.py [--quick]`.
 
 A 2D job of 48 tasks (L 128 and 192, R 0.3 / 0.5 / 0.7, 8 samples, gamma_max 1) is run
-  (a) task by task with `hpcepm-run`, one process after another (the baseline),
+  (a) task by task with `hpcepm-run`, one process after another (the baseline the issue names; each
+      process pays its own start-up: imports, numba cache loads, FFTW plans),
+  (a') the same tasks, with the campaign's own seeds, by `hpcepm.engine.run` one after another in one
+      process (the pure sequential engine time, no start-up per task),
   (b) by `mpirun -n 2` and `mpirun -n 3` `hpcepm-campaign` into one parallel HDF5 file,
 and the script prints wall times, throughput against the baseline, HDF5 write time as a share of task
 time (target < 1 %) and the master's CPU share of a core (target < 5 %), the last two read from the
@@ -58,6 +61,18 @@ def baseline(tasks: list[tuple[int, float]], gmax: float, tmp: Path) -> tuple[fl
     return time.perf_counter() - t0, engine
 
 
+def in_process(job: Path) -> float:
+    """Wall time of the job's own tasks (same seeds) run one after another by the engine in this process."""
+    from hpcepm.engine import run, warm_up
+    from hpcepm.job import load_job
+
+    warm_up()
+    t0 = time.perf_counter()
+    for t in load_job(job).tasks():
+        run(t.params, t.seed)
+    return time.perf_counter() - t0
+
+
 def campaign(np_: int, job: Path, out: Path) -> dict[str, float]:
     if out.exists():
         out.unlink()
@@ -94,12 +109,14 @@ def main() -> int:
         base_wall, base_engine = baseline(tasks, a.gamma_max, tmp)
         print(f"baseline hpcepm-run x {len(tasks)}: wall {base_wall:.2f} s (engine {base_engine:.2f} s, "
               f"the rest is process start-up)")
-        print(f"{'run':<12}{'wall s':>9}{'tasks':>7}{'engine s':>10}{'vs base wall':>14}{'vs base eng':>13}"
+        seq = in_process(job)
+        print(f"in-process engine.run x {len(tasks)} (campaign seeds): wall {seq:.2f} s")
+        print(f"{'run':<12}{'wall s':>9}{'tasks':>7}{'engine s':>10}{'vs base wall':>14}{'vs in-proc':>12}"
               f"{'HDF5 s':>9}{'HDF5 %':>8}{'master %core':>14}")
         for np_ in (2, 3):
             r = campaign(np_, job, tmp / "bench.h5")
             print(f"{'-n ' + str(np_):<12}{r['wall']:>9.2f}{r['done']:>7}{r['engine']:>10.2f}"
-                  f"{base_wall / r['wall']:>13.2f}x{base_engine / r['wall']:>12.2f}x"
+                  f"{base_wall / r['wall']:>13.2f}x{seq / r['wall']:>11.2f}x"
                   f"{r['write_s']:>9.3f}{r['write_pct']:>8.2f}{r['master_pct']:>14.2f}")
     return 0
 

@@ -11,8 +11,10 @@ Every time comes with the error it was measured with:
   with `same` = the trigger, step and event counts agree over that strain range;
 - paths: the same comparison with the propagator forced to sparse-only and to FFT-only steps;
 - micro: one propagator step against numpy.fft (max abs difference of the updated field).
-  sparse1 = Propagator.apply_sparse of one site with the fused stability scan (what one engine step of one
-  site costs; 'noscan' = the add alone); fft = apply_fft of k_star + 1 sites with the scan ('noscan':
+  sparse1 = one site's kernel add with the fused stability scan, timed as the engine runs it: repeated
+  inside one numba loop (the engine's sparse steps never return to Python), so that numba's per-call
+  dispatch (a few microseconds, column 'pycall': the same step called from Python) is not counted;
+  'noscan' = the add alone, called from Python; fft = apply_fft of k_star + 1 sites with the scan ('noscan':
   without); the bare pair is planned with the flags of the engine's own FFTW objects.
 
 The reference can be slow at large L: it runs in grid-point chunks until --reference-time-cap seconds,
@@ -42,9 +44,11 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numba
 import numpy as np
 
 from .kernel import make_kernel
+from .propagator import sparse_apply_scan
 from .reference import ReferenceSimulation
 from .sample import Result, SampleParams
 
@@ -245,6 +249,18 @@ def numpy_step(ghat: np.ndarray, shape: tuple[int, ...], sites: np.ndarray, d: n
     return np.fft.irfftn(np.fft.rfftn(inc.reshape(shape)) * ghat, s=shape, axes=axes).reshape(-1)
 
 
+INLOOP_REPS = 64
+
+
+@numba.njit(cache=True)
+def _sparse_in_loop(reps, s, kern, use_table, n0, n1, n2, sites, d, k, th, offset, unstable, c0, c1, c2):
+    """`reps` sparse steps from numba code, as the engine's _sparse_steps makes them."""
+    nu = 0
+    for _ in range(reps):
+        nu += sparse_apply_scan(s, kern, use_table, n0, n1, n2, sites, d, k, th, offset, unstable, c0, c1, c2)
+    return nu
+
+
 def bench_micro(dim: int, L: int, threads: int, rng: np.random.Generator) -> dict[str, Any]:
     import pyfftw
 
@@ -264,7 +280,11 @@ def bench_micro(dim: int, L: int, threads: int, rng: np.random.Generator) -> dic
     site1 = np.array([int(rng.integers(N))], dtype=np.int64)
     d1 = np.array([1e-12])
     t_sp = best_time(lambda: prop.apply_sparse(s, site1, d1, 1))
-    t_sp_scan = best_time(lambda: prop.apply_sparse(s, site1, d1, 1, th, 0.0, unstable))
+    t_sp_pycall = best_time(lambda: prop.apply_sparse(s, site1, d1, 1, th, 0.0, unstable))
+    sargs = prop.sparse_args()
+    kern_a, use_table, n0, n1, n2, c0, c1, c2 = sargs
+    t_sp_scan = best_time(lambda: _sparse_in_loop(INLOOP_REPS, s, kern_a, use_table, n0, n1, n2, site1, d1, 1,
+                                                  th, 0.0, unstable, c0, c1, c2)) / INLOOP_REPS
 
     k = max(prop.k_star + 1, 2)
     sites = np.sort(rng.choice(N, size=min(k, N), replace=False)).astype(np.int64)
@@ -305,6 +325,7 @@ def bench_micro(dim: int, L: int, threads: int, rng: np.random.Generator) -> dic
     return {
         "dim": dim, "L": L, "N": N, "threads": threads, "k_star": prop.k_star,
         "t_add_s": t_add, "t_sparse1_s": t_sp, "t_sparse1_scan_s": t_sp_scan,
+        "t_sparse1_scan_pycall_s": t_sp_pycall,
         "sparse_ratio": t_sp_scan / t_add, "sparse_ratio_noscan": t_sp / t_add,
         "fftw_flags": [list(fflags), list(bflags)],
         "fft_k": int(sites.size), "t_fft_s": t_fft, "t_fft_scan_s": t_fft_scan, "t_pyfftw_pair_s": t_pair,
@@ -376,14 +397,15 @@ def print_micro(rows: Sequence[dict[str, Any]], out: Any = None) -> None:
     print("sparse: one site, with the fused stability scan (noscan: the add alone) vs one `a += b` over N; "
           "target <= 3x\nfft: k_star+1 sites, with the fused scan (noscan: without) vs a bare pyFFTW "
           "rfftn+irfftn pair; target <= 1.5x", file=out)
-    print(f"{'D':>1} {'L':>4} {'threads':>7} {'k*':>5} {'a+=b':>9} {'sparse1':>9} {'ratio':>6} {'noscan':>6} "
+    print(f"{'D':>1} {'L':>4} {'threads':>7} {'k*':>5} {'a+=b':>9} {'sparse1':>9} {'ratio':>6} {'pycall':>7} "
+          f"{'noscan':>6} "
           f"{'err':>7} {'fft':>9} {'pyfftw':>9} {'ratio':>6} {'noscan':>6} {'err':>7}", file=out)
     print(f"bare pair planned with the engine's flags: {rows[0]['fftw_flags']}", file=out)
     for m in rows:
         us = 1e6
         print(f"{m['dim']:>1} {m['L']:>4} {m['threads']:>7} {m['k_star']:>5} {m['t_add_s'] * us:>9.2f} "
               f"{m['t_sparse1_scan_s'] * us:>9.2f} {m['sparse_ratio']:>6.2f} "
-              f"{m['sparse_ratio_noscan']:>6.2f} "
+              f"{m['t_sparse1_scan_pycall_s'] * us:>7.2f} {m['sparse_ratio_noscan']:>6.2f} "
               f"{_e(m['err_sparse1_vs_numpy']):>7} {m['t_fft_scan_s'] * us:>9.1f} "
               f"{m['t_pyfftw_pair_s'] * us:>9.1f} {m['fft_ratio']:>6.2f} {m['fft_ratio_noscan']:>6.2f} "
               f"{_e(m['err_fft_vs_numpy']):>7}", file=out)

@@ -428,10 +428,18 @@ def check_affinity(tasks: Sequence, rank: int) -> None:
                     "use mpirun --bind-to none (or srun --cpus-per-task=%d)", rank, cores, threads, threads)
 
 
+def _warm_up() -> None:
+    """Pay the engine's one-off start-up (numba cache loads) before the first task, not inside its cpu_s."""
+    from .engine import warm_up
+
+    warm_up()
+
+
 def worker(comm, plan: Plan, store: st.ResultStore | None, flag: StopFlag, host: str) -> None:
     """A rank > 0: receive tasks, run them in order, report each, until told to stop."""
     rank = comm.Get_rank()
     check_affinity(plan.tasks, rank)
+    _warm_up()
     inbox: deque = deque()
     ctrl = {"interrupt": False, "stop": False}
 
@@ -474,6 +482,8 @@ def solo(plan: Plan, store: st.ResultStore, flag: StopFlag, every_s: float,
     todo = _todo(store, tasks)
     prog = _progress(store, tasks, todo, every_s)
     tally = Tally()
+    if todo:
+        _warm_up()
     for i in todo:
         if flag:
             break

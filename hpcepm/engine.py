@@ -491,4 +491,14 @@ def run(params: SampleParams, seed: np.random.SeedSequence | int) -> Result:
     return sim.result()
 
 
-__all__ = ["COUNTERS", "DrawBuffer", "Simulation", "run", "task_streams"]
+def warm_up() -> None:
+    """Load numba's compiled code once per process (both paths, both dimensions, every variant), so that a
+    task's measured wall_s / cpu_s is its own work and not the process's start-up. Results are unaffected."""
+    for dim in (2, 3):
+        for variant, M in (("standard", None), ("random_thresholds", 0.9)):
+            p = SampleParams(dim=dim, L=4, R=0.3, variant=variant, M=M, gamma_max=0.5, dgamma=0.5)
+            for switch in (0, p.N):
+                Simulation(p, 0, switch=switch).advance()
+
+
+__all__ = ["COUNTERS", "DrawBuffer", "Simulation", "run", "task_streams", "warm_up"]

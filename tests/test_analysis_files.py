@@ -69,6 +69,17 @@ def test_refuses_newer_format_version(tmp_path, capsys):
     assert not (tmp_path / "rep").exists()
 
 
+def test_unwritable_out_exits_2_before_analysis(tmp_path, capsys):
+    rows, g = _small_rows()
+    p = tmp_path / "r.h5"
+    write_results(p, rows, g)
+    blocker = tmp_path / "afile"
+    blocker.write_text("not a directory")
+    assert main([str(p), "--out", str(blocker / "rep")]) == 2
+    assert "cannot write there" in capsys.readouterr().err
+    assert blocker.read_text() == "not a directory"
+
+
 def test_refuses_mixed_jobs(tmp_path, capsys):
     rows, g = _small_rows()
     a, b = tmp_path / "a.h5", tmp_path / "b.h5"

@@ -57,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     if out.exists() and not out.is_dir():
         print(f"hpcepm-analyze: error: --out {out} exists and is not a directory", file=sys.stderr)
         return 2
+    problem = _unwritable(out)
+    if problem:
+        print(f"hpcepm-analyze: error: --out {out}: {problem}", file=sys.stderr)
+        return 2
     from .report import summary, write_report
 
     a = analyze(campaign, opt)
@@ -67,6 +71,23 @@ def main(argv: list[str] | None = None) -> int:
     print(f"hpcepm-analyze: {done}/{total} tasks done, {len(s['points'])} points "
           f"({len(s['incomplete_points'])} incomplete), {len(figures)} figures -> {out / 'report.md'}")
     return 0
+
+
+def _unwritable(out: Path) -> str | None:
+    """Why `out` cannot receive the report (checked before the analysis runs), or None."""
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".hpcepm-write-probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        if created and out.is_dir():
+            out.rmdir()
+        return f"cannot write there ({e.strerror or e})"
+    if created:
+        out.rmdir()  # written again by write_report; a failed analysis leaves nothing behind
+    return None
 
 
 def _figures(a, out: Path) -> tuple[list[str], list[str]]:
