@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import sys
@@ -54,7 +55,8 @@ from . import store as st
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 3
 TAG_REPORT, TAG_CTRL = 11, 12
-WINDOW = 3  # tasks a worker holds at once: one running, two queued
+WINDOW = 3  # tasks a worker holds at least: one running, two queued
+QUEUE_S, MAX_WINDOW = 0.25, 512  # ... and enough for QUEUE_S of predicted work (tiny tasks), at most this
 POLL_MIN_S, POLL_MAX_S = 0.001, 0.02
 STOP_GRACE_S = 120.0
 STOP_SIGNALS = ("SIGTERM", "SIGUSR1", "SIGINT")
@@ -202,35 +204,58 @@ def apply_report(store: st.ResultStore, rep: Report, task, row: int, attempts: i
 # ----------------------------------------------------------------------------------------- progress
 
 
+ETA_COST_EXPONENT = 0.75  # time ~ cost^0.75 (N^1.5) between sizes: measured 2D L 16..128, 3D L 8..20
+
+
 @dataclass
 class Progress:
-    """Done/total per (D, L), tasks per second and a cost-weighted ETA; a bar on a TTY, lines otherwise."""
+    """Done/total per (D, L), tasks per second and an ETA from measured task times; a bar on a TTY, lines
+    otherwise."""
 
     total: dict[tuple[int, int], int]  # per (dim, L)
     done: dict[tuple[int, int], int]
-    cost_left: float
+    left: dict[tuple[int, int], int]  # tasks still to run in this run
+    cost: dict[tuple[int, int], float]  # the cost model's value for one task of (dim, L)
     every_s: float
     tty: bool
     start: float = field(default_factory=time.monotonic)
     done_run: int = 0
-    cost_done: float = 0.0
+    seconds: dict[tuple[int, int], float] = field(default_factory=dict)  # engine seconds this run
+    counts: dict[tuple[int, int], int] = field(default_factory=dict)  # tasks done this run
     last: float = 0.0
 
-    def task_done(self, dl: tuple[int, int], cost: float) -> None:
+    def task_done(self, dl: tuple[int, int], engine_s: float) -> None:
         self.done[dl] = self.done.get(dl, 0) + 1
+        self.left[dl] = max(self.left.get(dl, 0) - 1, 0)
         self.done_run += 1
-        self.cost_done += cost
-        self.cost_left -= cost
+        self.seconds[dl] = self.seconds.get(dl, 0.0) + engine_s
+        self.counts[dl] = self.counts.get(dl, 0) + 1
+
+    def per_task(self, dl: tuple[int, int]) -> float:
+        """Predicted engine seconds of one task of dl: its mean this run, else the mean of the measured
+        size nearest in cost, scaled by (cost ratio)^ETA_COST_EXPONENT."""
+        if self.counts.get(dl):
+            return self.seconds[dl] / self.counts[dl]
+        ref = min(self.counts, key=lambda h: abs(math.log(self.cost[h] / self.cost[dl])))
+        return self.seconds[ref] / self.counts[ref] * (self.cost[dl] / self.cost[ref]) ** ETA_COST_EXPONENT
 
     def line(self, now: float | None = None) -> str:
         """One progress line. With el the seconds since start (this run):
 
-            rate = tasks done this run / el,   ETA = el * (cost of tasks left) / (cost done this run)
+            rate = tasks done this run / el,
+            ETA  = el * (predicted engine seconds left) / (engine seconds done this run)
+
+        so the ETA carries the run's measured parallel efficiency and the measured cost of each size.
         """
         el = (time.monotonic() if now is None else now) - self.start
         n_done, n_all = sum(self.done.values()), sum(self.total.values())
         rate = self.done_run / el if el > 0 else 0.0
-        eta = _hms(el * self.cost_left / self.cost_done) if self.cost_done > 0 else "?"
+        spent = sum(self.seconds.values())
+        if spent > 0:
+            need = sum(n * self.per_task(dl) for dl, n in self.left.items() if n)
+            eta = _hms(el * need / spent)
+        else:
+            eta = "?"
         two_dims = len({dim for dim, _ in self.total}) > 1
         per_l = " ".join(f"{f'{dim}D ' if two_dims else ''}L={L}:{self.done.get((dim, L), 0)}/{n}"
                          for (dim, L), n in sorted(self.total.items()))
@@ -339,21 +364,27 @@ def _cleanup_checkpoints(store: st.ResultStore, tasks: Sequence, output: Path) -
 def _progress(store: st.ResultStore, tasks: Sequence, todo: Sequence[int], every_s: float) -> Progress:
     total: dict[tuple[int, int], int] = {}
     done: dict[tuple[int, int], int] = {}
+    cost: dict[tuple[int, int], float] = {}
     for t in tasks:
         L = (int(t.key[0]), int(t.key[1]))
         total[L] = total.get(L, 0) + 1
+        cost[L] = t.cost
         if store.status[store.rows[t.key_str]] == st.DONE:
             done[L] = done.get(L, 0) + 1
-    return Progress(total=total, done=done, cost_left=sum(tasks[i].cost for i in todo), every_s=every_s,
-                    tty=sys.stderr.isatty())
+    left: dict[tuple[int, int], int] = {}
+    for i in todo:
+        L = (int(tasks[i].key[0]), int(tasks[i].key[1]))
+        left[L] = left.get(L, 0) + 1
+    return Progress(total=total, done=done, left=left, cost=cost, every_s=every_s, tty=sys.stderr.isatty())
 
 
 def master(comm, plan: Plan, store: st.ResultStore | None, flag: StopFlag,
            every_s: float) -> tuple[Tally, bool]:
     """Rank 0 with workers: hand out tasks, collect reports; returns (tally, interrupted).
 
-    Each worker holds up to WINDOW tasks (one running, the others queued) so that it never waits for
-    the master between tasks; largest-first order makes the tasks queued at the end the smallest ones.
+    Each worker holds window() tasks (one running, the others queued) so that it never waits for the
+    master between tasks, even while the master sleeps between polls; largest-first order makes the
+    tasks queued at the end the smallest ones.
     A worker is sent "stop" once it holds none and none are left (or the campaign is stopping).
     """
     from mpi4py import MPI
@@ -400,11 +431,11 @@ def master(comm, plan: Plan, store: st.ResultStore | None, flag: StopFlag,
                     apply_report(store, rep, t, store.rows[t.key_str], attempts[rep.index], plan.output)
                 tally.add(rep)
                 if rep.outcome == "done":
-                    prog.task_done((int(t.key[0]), int(t.key[1])), t.cost)
+                    prog.task_done((int(t.key[0]), int(t.key[1])), rep.engine_s)
                 prog.maybe_show()
             if rep.interrupted and not flag:
                 flag.set(f"stop on rank {w}")
-        while queue and not flag and len(held[w]) < WINDOW:
+        while queue and not flag and len(held[w]) < window(prog, tasks[queue[-1]]):
             i = queue.pop()
             comm.send(("task", i, store.rows[tasks[i].key_str], attempts[i]), dest=w, tag=TAG_CTRL)
             held[w].append(i)
@@ -413,6 +444,17 @@ def master(comm, plan: Plan, store: st.ResultStore | None, flag: StopFlag,
             retired.add(w)
     prog.finish()
     return tally, bool(flag)
+
+
+def window(prog: Progress, task) -> int:
+    """How many tasks a worker should hold before `task` is sent: max(WINDOW, QUEUE_S / predicted
+    seconds per task), capped at MAX_WINDOW. Tiny tasks (milliseconds) would otherwise leave the worker
+    idle for most of the master's and its own poll intervals (measured: 1200 tasks of 2 ms took 26 s with
+    WINDOW alone against 4 s in one process)."""
+    if not prog.counts:
+        return WINDOW
+    t = prog.per_task((int(task.key[0]), int(task.key[1])))
+    return int(min(MAX_WINDOW, max(WINDOW, math.ceil(QUEUE_S / max(t, 1e-6)))))
 
 
 def check_affinity(tasks: Sequence, rank: int) -> None:
@@ -494,7 +536,7 @@ def solo(plan: Plan, store: st.ResultStore, flag: StopFlag, every_s: float,
                        host=host)
         tally.add(rep)
         if rep.outcome == "done":
-            prog.task_done((int(t.key[0]), int(t.key[1])), t.cost)
+            prog.task_done((int(t.key[0]), int(t.key[1])), rep.engine_s)
         prog.maybe_show()
     prog.finish()
     return tally, bool(flag)

@@ -378,14 +378,17 @@ def test_failed_tasks_exit_1_and_are_retried(tmp_path):
 
 
 def test_progress_rate_and_eta_convention():
-    """rate = tasks done this run / elapsed; ETA = elapsed * cost left / cost done this run."""
-    p = campaign.Progress(total={(2, 8): 4, (2, 16): 2}, done={(2, 8): 1}, cost_left=10.0, every_s=10,
-                          tty=False, start=100.0)
+    """rate = tasks done this run / elapsed; ETA = elapsed * predicted engine s left / engine s done,
+    a size not measured yet predicted from the nearest measured one by (cost ratio)^ETA_COST_EXPONENT."""
+    p = campaign.Progress(total={(2, 8): 4, (2, 16): 2}, done={(2, 8): 1}, left={(2, 8): 3, (2, 16): 2},
+                          cost={(2, 8): 1.0, (2, 16): 16.0}, every_s=10, tty=False, start=100.0)
     assert p.line(now=101.0).startswith("1/6 done (17%), 0 samples/s, ETA ?")
-    p.task_done((2, 16), 2.0)
+    p.task_done((2, 16), 8.0)
+    # left: 3 x L=8 predicted 8 * (1/16)^0.75 = 1 s each, 1 x L=16 at 8 s: 11 s; 8 s took 40 s -> 55 s
+    assert p.line(now=140.0) == "2/6 done (33%), 0.025 samples/s, ETA 0:55 | L=8:1/4 L=16:1/2"
     p.task_done((2, 8), 2.0)
-    # 2 tasks in 40 s; cost 6 left after 4 done -> 60 s
-    assert p.line(now=140.0) == "3/6 done (50%), 0.05 samples/s, ETA 1:00 | L=8:2/4 L=16:1/2"
+    # measured now: L=8 at 2 s: 2 x 2 + 1 x 8 = 12 s left; 10 s done in 40 s -> 48 s
+    assert p.line(now=140.0) == "3/6 done (50%), 0.05 samples/s, ETA 0:48 | L=8:2/4 L=16:1/2"
     p.total[(3, 8)] = 1
     assert "| 2D L=8:2/4 2D L=16:1/2 3D L=8:0/1" in p.line(now=140.0)
     assert campaign._hms(3725) == "1:02:05"
