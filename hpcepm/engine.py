@@ -40,29 +40,12 @@ from .kernel import make_kernel
 from .observables import Recorder, count_yields, invariant_line_means
 from .propagator import Propagator, sparse_apply_scan
 from .sample import COUNTERS, Result, SampleParams
+from .streams import NEW_THRESHOLD_MEAN, NEW_THRESHOLD_STD, task_streams
 
-STREAM_INITIAL, STREAM_ETA, STREAM_THRESHOLD = 0, 1, 2
-NEW_THRESHOLD_MEAN, NEW_THRESHOLD_STD = 1.0, 0.1
 STATE_VERSION = 1
 MIN_BLOCK = 4096  # random draws per block (at least N): few refills, small saved state
 POLL_S = 0.2  # should_stop is polled at most this often
 _M64 = (1 << 64) - 1
-
-
-def task_streams(seed: np.random.SeedSequence | int) -> tuple[np.random.Generator, ...]:
-    """Generator(PCG64(SeedSequence(ss.entropy, spawn_key=ss.spawn_key + (k,)))) for k = 0, 1, 2."""
-    if isinstance(seed, bool) or not isinstance(seed, (np.random.SeedSequence, int, np.integer)):
-        raise ValueError(f"seed must be a numpy SeedSequence or a non-negative int, got {seed!r}")
-    if not isinstance(seed, np.random.SeedSequence):
-        if seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-        seed = np.random.SeedSequence(int(seed))
-    return tuple(
-        np.random.Generator(
-            np.random.PCG64(np.random.SeedSequence(seed.entropy, spawn_key=tuple(seed.spawn_key) + (k,)))
-        )
-        for k in (STREAM_INITIAL, STREAM_ETA, STREAM_THRESHOLD)
-    )
 
 
 def _bitgen_get(rng: np.random.Generator) -> np.ndarray:

@@ -41,25 +41,7 @@ import numpy as np
 
 from .kernel import make_kernel
 from .sample import AVALANCHE_DTYPE, COUNTERS, Result, SampleParams
-
-STREAM_INITIAL, STREAM_ETA, STREAM_THRESHOLD = 0, 1, 2
-NEW_THRESHOLD_MEAN, NEW_THRESHOLD_STD = 1.0, 0.1
-
-
-def task_streams(seed: np.random.SeedSequence | int) -> tuple[np.random.Generator, ...]:
-    """The task's generators k = 0, 1, 2: Generator(PCG64(SeedSequence(entropy, spawn_key + (k,))))."""
-    if isinstance(seed, bool) or not isinstance(seed, (np.random.SeedSequence, int, np.integer)):
-        raise ValueError(f"seed must be a numpy SeedSequence or a non-negative int, got {seed!r}")
-    if not isinstance(seed, np.random.SeedSequence):
-        if seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-        seed = np.random.SeedSequence(int(seed))
-    return tuple(
-        np.random.Generator(
-            np.random.PCG64(np.random.SeedSequence(seed.entropy, spawn_key=tuple(seed.spawn_key) + (k,)))
-        )
-        for k in (STREAM_INITIAL, STREAM_ETA, STREAM_THRESHOLD)
-    )
+from .streams import NEW_THRESHOLD_MEAN, NEW_THRESHOLD_STD, task_streams
 
 
 def draw_new_thresholds(rng: np.random.Generator, k: int) -> np.ndarray:
