@@ -67,9 +67,11 @@ class UsageError(ValueError):
 
 
 def run_sample(params: SampleParams, seed: int) -> Result:
-    """The engine's run on SeedSequence(seed); imported lazily so that --help works without it."""
-    from .engine import run
+    """The engine's run on SeedSequence(seed); imported lazily so that --help works without it. The
+    process's one-off numba cache loads are paid first, so the reported wall/CPU time is the sample's."""
+    from .engine import run, warm_up
 
+    warm_up()
     return run(params, np.random.SeedSequence(seed))
 
 
