@@ -1,8 +1,9 @@
-# A real small 3D campaign across the brittle-ductile crossover (R ~ 0.3-0.6 in 3D at these sizes).
+# A real small 3D campaign across the brittle-ductile crossover (the chi_dis peak of dn_max sits at
+# R ~ 0.29 at these sizes).
 # 4 L x 15 R x (80 + 48 + 32 + 16) samples = 15 x 176 = 2640 tasks.
 # Estimate (hpcepm.engine, 1 thread, measured on two samples per (L, R) on a loaded 2-core machine):
 # 4 / 14 / 44 / 130 ms of CPU per task at L = 8 / 12 / 16 / 20, about 70 s for the whole job, so
-# `mpirun -n 2` (one worker) on 2 cores should finish in 1-3 minutes, writes included.
+# Measured: `mpirun -n 2 --bind-to none hpcepm-campaign jobs/3d.yaml` took 33 s on 2 cores.
 name: 3d
 variant: standard
 seed: 2
