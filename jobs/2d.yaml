@@ -2,7 +2,7 @@
 # R ~ 0.2-0.3 at these sizes and moves down with L).
 # 4 L x 15 R x (80 + 48 + 48 + 32) samples = 15 x 208 = 3120 tasks.
 # Estimate (hpcepm.engine, 1 thread, measured on two samples per (L, R) on a loaded 2-core machine):
-# 1.4 / 4 / 21 / 190 ms of CPU per task at L = 16 / 32 / 64 / 128, about 2 min for the whole job, so
+# 1.4 / 4 / 21 / 190 ms of CPU per task at L = 16 / 32 / 64 / 128, about 2 min for the whole job.
 # Measured: `mpirun -n 2 --bind-to none hpcepm-campaign jobs/2d.yaml` took 90 s on 2 cores.
 name: 2d
 variant: standard
