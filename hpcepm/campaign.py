@@ -59,6 +59,7 @@ WINDOW = 3  # tasks a worker holds at least: one running, two queued
 QUEUE_S, MAX_WINDOW = 0.25, 512  # ... and enough for QUEUE_S of predicted work (tiny tasks), at most this
 POLL_MIN_S, POLL_MAX_S = 0.001, 0.02
 STOP_GRACE_S = 120.0
+CHECKPOINT_EVERY_S = 600.0  # periodic engine-state saves of a running task (a kill -9 loses at most this)
 STOP_SIGNALS = ("SIGTERM", "SIGUSR1", "SIGINT")
 
 log = logging.getLogger("hpcepm.campaign")
@@ -80,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--status", metavar="FILE", help="summarize a result file (no MPI) and exit")
     p.add_argument("--log-every", metavar="S", type=float, default=10.0,
                    help="seconds between progress lines when stderr is not a terminal (default 10)")
+    p.add_argument("--checkpoint-every", metavar="S", type=float, default=CHECKPOINT_EVERY_S,
+                   help="save a running task's engine state every S seconds, so that a kill -9 loses at "
+                        f"most S seconds of it (default {CHECKPOINT_EVERY_S:g}; 0 = only on signals)")
     return p
 
 
@@ -134,11 +138,14 @@ class Report:
 
 
 def run_task(task, index: int, row: int, attempts: int, *, output: Path, model_hash: str,
-             sink: st.ResultStore | None, should_stop: Callable[[], bool], rank: int, host: str) -> Report:
+             sink: st.ResultStore | None, should_stop: Callable[[], bool], rank: int, host: str,
+             checkpoint_every_s: float = 0.0) -> Report:
     """Run (or resume) one task; write its row into `sink` (None: return the Result in the report).
 
     Order: attempts, then either the row (data, status done last) and the checkpoint's removal, or the
-    checkpoint file then status 3, or status 2 on an engine error.
+    checkpoint file then status 3, or status 2 on an engine error. With checkpoint_every_s > 0 the running
+    engine's state is also saved every that many seconds (the row stays pending), so that a kill -9 loses
+    at most that much of the task: restarts are bitwise exact, so the saves never change the result.
     """
     from .engine import Simulation
 
@@ -160,7 +167,7 @@ def run_task(task, index: int, row: int, attempts: int, *, output: Path, model_h
                 st.remove_checkpoint(output, task.key)
         if sim is None:
             sim = Simulation(task.params, task.seed)
-        finished = sim.advance(should_stop=should_stop)
+        finished = _advance(sim, task, output, model_hash, should_stop, checkpoint_every_s)
         if finished:
             result = sim.result()
             rep.outcome = "done"
@@ -184,6 +191,21 @@ def run_task(task, index: int, row: int, attempts: int, *, output: Path, model_h
     rep.engine_s = time.perf_counter() - t0
     rep.write_s = (sink.write_s - w0) if sink is not None else 0.0
     return rep
+
+
+def _advance(sim, task, output: Path, model_hash: str, should_stop: Callable[[], bool],
+             every_s: float) -> bool:
+    """sim.advance(), saving a checkpoint every `every_s` seconds of it; False if should_stop() said so."""
+    if not every_s > 0:
+        return sim.advance(should_stop=should_stop)
+    while True:
+        due = time.monotonic() + every_s
+        if sim.advance(should_stop=lambda due=due: should_stop() or time.monotonic() >= due):
+            return True
+        if should_stop():
+            return False
+        st.save_checkpoint(output, task.key, sim.save_state(), model_hash)
+        log.info("periodic checkpoint of %s at gamma=%.6g", task.key_str, float(sim.gamma))
 
 
 def apply_report(store: st.ResultStore, rep: Report, task, row: int, attempts: int, output: Path) -> None:
@@ -324,6 +346,7 @@ class Plan:
     tasks: list
     output: Path
     parallel: bool
+    checkpoint_every_s: float = CHECKPOINT_EVERY_S
 
 
 @dataclass
@@ -511,7 +534,8 @@ def worker(comm, plan: Plan, store: st.ResultStore | None, flag: StopFlag, host:
         else:
             rep = run_task(plan.tasks[i], i, row, attempts, output=plan.output,
                            model_hash=plan.info.model_hash, sink=store if plan.parallel else None,
-                           should_stop=should_stop, rank=rank, host=host)
+                           should_stop=should_stop, rank=rank, host=host,
+                           checkpoint_every_s=plan.checkpoint_every_s)
         rep.interrupted = rep.interrupted or bool(flag)
         comm.send(rep, dest=0, tag=TAG_REPORT)
 
@@ -533,7 +557,7 @@ def solo(plan: Plan, store: st.ResultStore, flag: StopFlag, every_s: float,
         row = store.rows[t.key_str]
         rep = run_task(t, i, row, int(store.attempts[row]) + 1, output=plan.output,
                        model_hash=plan.info.model_hash, sink=store, should_stop=lambda: bool(flag), rank=0,
-                       host=host)
+                       host=host, checkpoint_every_s=plan.checkpoint_every_s)
         tally.add(rep)
         if rep.outcome == "done":
             prog.task_done((int(t.key[0]), int(t.key[1])), rep.engine_s)
@@ -587,6 +611,8 @@ def _plan(args: argparse.Namespace) -> Plan:
             raise ValueError(f"--shard {args.shard}: this shard has no tasks (the job has fewer than {n})")
     if args.log_every is not None and not args.log_every > 0:
         raise ValueError(f"--log-every must be > 0 seconds, got {args.log_every}")
+    if not args.checkpoint_every >= 0 or args.checkpoint_every == float("inf"):
+        raise ValueError(f"--checkpoint-every must be a number of seconds >= 0, got {args.checkpoint_every}")
     info = st.JobInfo(name=job.name, yaml_text=job.text, model_hash=job.model_hash(), variant=job.variant,
                       seed=int(job.seed))
     parent = output.parent
@@ -596,7 +622,8 @@ def _plan(args: argparse.Namespace) -> Plan:
         st.check_compatible(output, info, tasks)
     else:
         st.grid_of(tasks)
-    return Plan(info=info, tasks=tasks, output=output, parallel=False)
+    return Plan(info=info, tasks=tasks, output=output, parallel=False,
+                checkpoint_every_s=float(args.checkpoint_every))
 
 
 def _mpi_comm():

@@ -366,6 +366,40 @@ def test_signals_checkpoint_and_resume(tmp_path):
 
 
 @pytest.mark.mpi
+@pytest.mark.slow
+def test_periodic_checkpoint_survives_kill9_of_whole_run(tmp_path):
+    """--checkpoint-every S saves a running task's state every S s (its row stays pending): after a kill -9
+    of every process the rerun continues the task from that state, and the row equals an uninterrupted
+    run's bit for bit."""
+    text = LONG.replace("samples: 2", "samples: 1")
+    ref_dir = tmp_path / "ref"
+    ok(mh.run_campaign(None, str(write(ref_dir, text.format(output="ref.h5")))))
+    job = write(tmp_path, text.format(output="out.h5"))
+    out, ckpt = tmp_path / "out.h5", tmp_path / "out.h5.ckpt"
+    proc = mh.start_campaign(2, str(job), "--checkpoint-every", "0.3", log=tmp_path / "run1.log")
+    t0 = time.monotonic()
+    while not list(ckpt.glob("*.npz")) and time.monotonic() - t0 < 60:
+        assert proc.poll() is None, (tmp_path / "run1.log").read_text()
+        time.sleep(0.05)
+    mh.kill_all(proc)
+    mh.wait_gone(proc)
+    assert list(ckpt.glob("*.npz")), "no periodic checkpoint was written"
+    assert (st.read_table(out)["tasks/status"] == st.PENDING).all()
+    log = ok(mh.run_campaign(2, str(job)))
+    assert "(1 resumed from checkpoints)" in log and "from its checkpoint at gamma=" in log, log
+    assert_rows_equal(ref_dir / "ref.h5", out)
+    assert not ckpt.exists()
+
+
+@pytest.mark.mpi
+def test_bad_checkpoint_every_exits_2(tmp_path):
+    job = smoke_job(tmp_path)
+    r = mh.run_campaign(None, str(job), "--checkpoint-every", "-1")
+    assert r.returncode == 2 and "--checkpoint-every must be" in r.stderr, r.stderr
+    assert not (tmp_path / "out.h5").exists()
+
+
+@pytest.mark.mpi
 def test_failed_tasks_exit_1_and_are_retried(tmp_path):
     """An engine error fails its task (status 2, exit 1), not the campaign; a rerun retries it."""
     job = smoke_job(tmp_path, **{"threads: 1": "threads: 1\nmax_avalanche_steps: 1"})

@@ -42,7 +42,7 @@ LONG_JOB = """\
 name: tlimit
 variant: standard
 seed: 20260101
-gamma_max: 20.0
+gamma_max: 40.0  # ~3 s per task: a wide margin for the time-limit signal to land mid-run
 dgamma: 0.1
 threads: 1
 output: tlimit.h5
