@@ -137,10 +137,11 @@ def test_status_output(smoke_ref, capsys):
     assert campaign.main(["--status", str(smoke_ref)]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith(f"{smoke_ref}: job 'smoke'")
-    assert out[1].split() == ["D", "L", "total", "done", "pending", "checkpointed", "failed", "ckpt_files"]
-    assert out[2].split() == ["2", "8", "6", "6", "0", "0", "0", "0"]
-    assert out[3].split() == ["2", "12", "6", "6", "0", "0", "0", "0"]
-    assert out[4].split() == ["all", "12", "12", "0", "0", "0", "0"]
+    assert out[1].split() == ["D", "L", "total", "done", "stopped", "pending", "checkpointed", "failed",
+                              "ckpt_files"]
+    assert out[2].split() == ["2", "8", "6", "6", "0", "0", "0", "0", "0"]
+    assert out[3].split() == ["2", "12", "6", "6", "0", "0", "0", "0", "0"]
+    assert out[4].split() == ["all", "12", "12", "0", "0", "0", "0", "0"]
 
 
 def test_status_errors(tmp_path, capsys):

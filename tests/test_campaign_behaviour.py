@@ -148,7 +148,7 @@ def test_every_interruption_resumes_to_the_uninterrupted_result(tmp_path, chain_
     proc = mh.start_campaign(2, str(job), log=log1)
     wait_until(lambda: (column(out, "tasks/attempts") >= 1).any(), proc, "a task running")
     lines = status_of(out)
-    assert lines[2].split() == ["2", "160", "2", "0", "2", "0", "0", "0"], lines
+    assert lines[2].split() == ["2", "160", "2", "0", "0", "2", "0", "0", "0"], lines
     time.sleep(0.3)
     t0 = time.monotonic()
     for pid in mh.rank_pids(proc):
@@ -166,7 +166,7 @@ def test_every_interruption_resumes_to_the_uninterrupted_result(tmp_path, chain_
     proc.send_signal(signal.SIGSTOP)  # paused while the file is read: the task must not finish meanwhile
     try:
         lines = status_of(out)  # the serial writer holds the file open (and its HDF5 lock)
-        assert lines[2].split() == ["2", "160", "2", "0", "1", "1", "0", "1"], lines
+        assert lines[2].split() == ["2", "160", "2", "0", "0", "1", "1", "0", "1"], lines
         assert analyze_live(out, tmp_path / "live0")["tasks"] == {"total": 2, "done": 0}
     finally:
         proc.send_signal(signal.SIGCONT)
@@ -199,7 +199,7 @@ def test_every_interruption_resumes_to_the_uninterrupted_result(tmp_path, chain_
     mh.kill_all(proc, signal.SIGSTOP)
     try:
         lines = status_of(out)
-        assert lines[2].split() == ["2", "160", "2", "1", "1", "0", "0", "1"], lines
+        assert lines[2].split() == ["2", "160", "2", "1", "0", "1", "0", "0", "1"], lines
         assert lines[-1] == "hosts: " + socket.gethostname()
         s = analyze_live(out, tmp_path / "live1")
         assert s["tasks"] == {"total": 2, "done": 1}

@@ -201,7 +201,8 @@ def test_model_hash_formula(tmp_path: Path) -> None:
     c = job.canonical()
     assert c["model"] == model and c["name"] == "t" and c["output"] == str(job.output)
     assert c["ensembles"] == [
-        {"dim": 2, "L": [8, 12], "R": [0.3, 0.6], "M": None, "samples": {"8": 2, "12": 2}}
+        {"dim": 2, "L": [8, 12], "R": [0.3, 0.6], "M": None, "samples": {"8": 2, "12": 2},
+         "stop": "gamma_max"}
     ]
     json.dumps(c)  # serializable
 

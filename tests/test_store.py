@@ -274,9 +274,9 @@ def test_summary_counts(tmp_path):
     assert sm.hosts == ["n1", "n2"] and sm.total["done"] == 2
     text = st.format_summary(sm)
     lines = text.splitlines()
-    assert lines[2].split() == ["2", "8", "4", "1", "3", "0", "0", "0"]
-    assert lines[3].split() == ["2", "12", "4", "1", "1", "1", "1", "1"]
-    assert lines[4].split() == ["all", "8", "2", "4", "1", "1", "1"]
+    assert lines[2].split() == ["2", "8", "4", "1", "0", "3", "0", "0", "0"]
+    assert lines[3].split() == ["2", "12", "4", "1", "0", "1", "1", "1", "1"]
+    assert lines[4].split() == ["all", "8", "2", "0", "4", "1", "1", "1"]
 
 
 def test_snapshots_and_avalanches(tmp_path):

@@ -91,7 +91,8 @@ def markdown(s: dict[str, Any]) -> str:
     rows = []
     for r in s["per_L"]:
         parts = (("peak", r["dn_max_reason"]), ("peak errors", r["dn_max_peak_flag"]),
-                 (f"{x}_o", r["x_o_reason"]), (f"{x}_o significance", r["x_o_signif_reason"]))
+                 (f"{x}_o", r["x_o_reason"]), (f"{x}_o significance", r["x_o_signif_reason"]),
+                 ("dsig_max", "from stopped samples (up to the stop)" if r.get("dsig_max_stopped") else ""))
         why = "; ".join(f"{w}: {t}" for w, t in parts if t)
         unb = r["dn_max_unbracketed_fraction"]
         rows.append(

@@ -64,6 +64,11 @@ class Overshoot:
     reason: str
 
 
+def unavailable_overshoot(reason: str) -> Overshoot:
+    """The Overshoot of a point that cannot be judged (e.g. its samples stopped early), with the reason."""
+    return Overshoot(math.nan, math.nan, -1, math.nan, -1, False, reason)
+
+
 def _window(curves: np.ndarray, plateau_fraction: float) -> tuple[np.ndarray, int, str]:
     """(the curves on the columns every sample has, the plateau window's first column, reason)."""
     valid = np.flatnonzero(np.all(np.isfinite(curves), axis=0))

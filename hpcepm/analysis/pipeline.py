@@ -18,6 +18,7 @@ from .overshoot import (
     overshoot,
     overshoot_onset,
     overshoot_replicates,
+    unavailable_overshoot,
 )
 from .peaks import PeakStats, peak_with_errors
 from .reader import Campaign
@@ -27,6 +28,8 @@ from .stats import OBSERVABLES, Point, bootstrap_rng, control_name, point_table
 COLLAPSE_BOOT_MAX = 50  # bootstrap replicates re-optimized for the collapse errors (cost ~ 20 ms each)
 COST_BOOT_MAX = 200  # bootstrap replicates per subsample of the error-vs-time curves
 ONSET_BOOT_MAX = 1000  # bootstrap replicates of the overshoot zero crossing R_o
+STOPPED_REASON = ("samples stopped once Delta n_max was final (stop: dn_final): no full stress curves; "
+                  "run this point with stop: gamma_max for the overshoot")
 
 
 @dataclass
@@ -103,7 +106,8 @@ def _per_L(c: Campaign, points: list[Point], opt: Options) -> LResult:
         boot = np.stack([p.obs[name].chi_boot for p in with_data], axis=1) if with_data else np.zeros((0, 0))
         err = np.array([p.obs[name].chi_err for p in with_data])
         peaks[name] = peak_with_errors(x, chi, boot, err)
-    ovs = [overshoot(c.sigma[p.rows], opt.plateau_fraction, opt.overshoot_z) for p in points]
+    ovs = [unavailable_overshoot(STOPPED_REASON) if p.stopped
+           else overshoot(c.sigma[p.rows], opt.plateau_fraction, opt.overshoot_z) for p in points]
     onset = overshoot_onset(np.array([p.x for p in points]), np.array([o.overshoots for o in ovs]),
                             np.array([not o.reason for o in ovs]))
     judged = [(p, o) for p, o in zip(points, ovs, strict=True) if not o.reason]
@@ -176,6 +180,13 @@ def analyze(c: Campaign, opt: Options | None = None) -> Analysis:
     costs = [point_cost(c, p, opt.target_error, nb, opt.seed) for p in points if p.n_done >= 2]
     a = Analysis(c, opt, control_name(c.variant), points, dims, costs, per_L_cost(costs))
     a.notes.extend(c.warnings)
+    stopped = [p for p in points if p.stopped]
+    if stopped:
+        a.notes.append(
+            f"{len(stopped)} point(s) hold samples stopped once Delta n_max was final (stop: dn_final): "
+            "their Delta sigma_max is the maximum up to the stop, not over the whole run, so "
+            "chi_dis(dsig_max) there is flagged (dsig_max_stopped); their mean curves end where the "
+            "first sample stopped and their overshoot is unavailable")
     if c.duplicates:
         a.notes.append(f"{c.duplicates} task(s) done in more than one file: the first file's row is used")
     return a

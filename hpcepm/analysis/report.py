@@ -61,6 +61,8 @@ def point_rows(a: Analysis) -> list[dict[str, Any]]:
             "n_checkpointed": p.n_checkpointed,
             "complete": p.complete,
             "cpu_s": p.cpu_s,
+            "n_stopped": p.n_stopped,
+            "dsig_max_stopped": p.stopped,
         }
         for name in OBSERVABLES:
             o = p.obs[name]
@@ -102,6 +104,8 @@ def L_rows(a: Analysis) -> list[dict[str, Any]]:
                 "L": lr.L,
                 "N": lr.N,
                 "complete": all(p.complete for p in lr.points),
+                # Delta sigma_max of stopped samples is the maximum up to their stop (hpcepm.model.stops)
+                "dsig_max_stopped": any(p.stopped for p in lr.points),
             }
             for name in OBSERVABLES:
                 ps = lr.peaks[name]

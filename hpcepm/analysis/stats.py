@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..model import variants
+from ..model import stops, variants
 from ..results.schema import CHECKPOINTED as STATUS_CHECKPOINTED
 from ..results.schema import DONE as STATUS_DONE
 from ..results.schema import FAILED as STATUS_FAILED
@@ -108,6 +108,14 @@ class Point:
     se_sigma: np.ndarray = field(repr=False)
     mean_n: np.ndarray = field(repr=False)
     se_n: np.ndarray = field(repr=False)
+    n_stopped: int = 0  # done samples that ended before gamma_max by their stop rule (hpcepm.model.stops)
+
+    @property
+    def stopped(self) -> bool:
+        """Some done sample ran with a stop rule without full curves: the point serves Delta n_max only
+        (its mean curves end where the first sample stopped, its overshoot is unavailable, and its
+        Delta sigma_max is the maximum up to each sample's stop)."""
+        return self.n_stopped > 0
 
     @property
     def complete(self) -> bool:
@@ -115,7 +123,9 @@ class Point:
 
 
 def mean_curve(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Column mean and standard error of (n, K+1) curves, ignoring NaN (rows stopped early)."""
+    """Column mean and standard error of (n, K+1) curves, only where every sample has a value: a column
+    that some samples lack (stopped early, hpcepm.model.stops) is NaN, since the mean of the samples that
+    are left would be biased toward the samples that yield late."""
     K1 = curves.shape[1]
     if curves.shape[0] == 0:
         return np.full(K1, np.nan), np.full(K1, np.nan)
@@ -124,8 +134,19 @@ def mean_curve(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         warnings.simplefilter("ignore", RuntimeWarning)
         m = np.nanmean(curves, axis=0)
         s = np.nanstd(curves, axis=0, ddof=1) / np.sqrt(cnt)
-    s[cnt < 2] = np.nan
+    m[cnt < curves.shape[0]] = np.nan
+    s[(cnt < 2) | (cnt < curves.shape[0])] = np.nan
     return m, s
+
+
+def stopped_rows(c: Campaign) -> np.ndarray:
+    """Per task: whether it ran with a stop rule without full curves (obs/stop; a file without the column
+    ran every sample to gamma_max)."""
+    codes = c.columns.get("stop")
+    if codes is None:
+        return np.zeros(c.dim.shape, dtype=bool)
+    full = {r.code for r in stops.DECLARED if r.full_curves} | {stops.LEGACY_CODE}
+    return ~np.isin(np.asarray(codes, dtype=np.int64), list(full))
 
 
 def point_table(c: Campaign, bootstrap: int = 1000, seed: int = 0) -> list[Point]:
@@ -136,6 +157,7 @@ def point_table(c: Campaign, bootstrap: int = 1000, seed: int = 0) -> list[Point
     Mkey = np.where(np.isnan(c.M), -1.0, c.M)
     rows = zip(c.dim, c.L, c.R, Mkey, strict=True)
     keys = sorted({(int(d), int(L), float(R), float(M)) for d, L, R, M in rows})
+    stopped = stopped_rows(c)
     out = []
     for d, L, R, Mk in keys:
         sel = np.flatnonzero((c.dim == d) & (c.L == L) & (c.R == R) & (Mkey == Mk))
@@ -149,6 +171,7 @@ def point_table(c: Campaign, bootstrap: int = 1000, seed: int = 0) -> list[Point
         vb = bootstrap_variances(vals, bootstrap, bootstrap_rng(seed, d, L, key))
         obs = {name: obs_stats(vals[:, j], N, vb[:, j]) for j, name in enumerate(OBSERVABLES)}
         ms, ss = mean_curve(c.sigma[done])
+        n_stopped = int(np.sum(stopped[done]))
         mn, sn = mean_curve(c.n[done])
         out.append(
             Point(
@@ -156,7 +179,7 @@ def point_table(c: Campaign, bootstrap: int = 1000, seed: int = 0) -> list[Point
                 n_pending=int(np.sum(st == STATUS_PENDING)), n_failed=int(np.sum(st == STATUS_FAILED)),
                 n_checkpointed=int(np.sum(st == STATUS_CHECKPOINTED)), n_total=sel.size,
                 cpu_s=float(np.sum(c.cpu_s[done])), wall_s=float(np.sum(c.wall_s[done])), rows=done, obs=obs,
-                mean_sigma=ms, se_sigma=ss, mean_n=mn, se_n=sn,
+                mean_sigma=ms, se_sigma=ss, mean_n=mn, se_n=sn, n_stopped=n_stopped,
             )
         )
     out.sort(key=lambda p: (p.dim, p.L, p.x))

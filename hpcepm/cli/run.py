@@ -2,7 +2,7 @@
 
     hpcepm-run --dim 2 --L 64 --R 0.3 [--variant standard] [--M 1.2] [--seed 0] [--gamma-max 2]
                [--dgamma 0.01] [--threads 1] [--precision float64] [--snapshots 0.1,0.5] [--avalanches]
-               [--out run.h5 | run.json] [--plot run.png] [--force]
+               [--stop gamma_max|dn_final] [--out run.h5 | run.json] [--plot run.png] [--force]
 
 The sample is `hpcepm.engine.run(params, numpy.random.SeedSequence(seed))`.
 Exit codes: 0 done; 2 bad flags (nothing run, no file created); 1 the run or a write failed;
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..model import variants
+from ..model import stops, variants
 from ..model.sample import DEFAULT_GAMMA_MAX, Result, SampleParams
 from ..results.single import OUT_SUFFIXES, read_run, write_result
 from ..tools.files import atomic_write
@@ -106,6 +106,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--snapshots", default=None, help="comma-separated strains for plastic-activity snapshots")
     p.add_argument("--avalanches", action="store_true", help="keep the avalanche list")
     p.add_argument("--max-avalanche-steps", type=int, default=None, help="runaway-avalanche step limit")
+    p.add_argument("--stop", default=stops.DEFAULT,
+                   help="when the sample ends: "
+                   + "; ".join(f"{r.name}: {r.description}" for r in stops.DECLARED))
     p.add_argument("--out", default=None, help="result file: .h5/.hdf5 (HDF5) or .json")
     p.add_argument("--plot", default=None, help="PNG figure of sigma(gamma), n(gamma) and a snapshot")
     p.add_argument("--force", action="store_true", help="overwrite existing --out/--plot files")
@@ -142,6 +145,7 @@ def _validate(args: argparse.Namespace) -> tuple[SampleParams, int, Path | None,
         snapshots=snapshots,
         avalanches=args.avalanches,
         max_avalanche_steps=args.max_avalanche_steps,
+        stop=args.stop,
     )  # raises ValueError naming the parameter
     out = _check_target("--out", args.out, tuple(OUT_SUFFIXES), args.force)
     plot = _check_target("--plot", args.plot, (".png",), args.force)
@@ -183,7 +187,9 @@ def summary(params: SampleParams, seed: int, result: Result) -> str:
         f"  (fft steps {c.get('fft_steps', 0)}, sparse steps {c.get('sparse_steps', 0)})",
         f"  dsig_max {result.dsig_max:.6g} at gamma {result.gamma_at_dsig_max:.6g}",
         f"  dn_max   {result.dn_max:.6g} at gamma {result.gamma_at_dn_max:.6g}",
-        f"  final    sigma {_last(result.sigma):.6g}  n {_last(result.n):.6g}",
+        f"  stop     {params.stop} at gamma {result.gamma_stop:.6g}",
+        f"  final    sigma {_last(result.sigma):.6g}  n {_last(result.n):.6g}"
+        + ("" if stops.get(params.stop).full_curves else "  (last grid point before the stop)"),
         f"  time     wall {result.wall_s:.3f} s  cpu {result.cpu_s:.3f} s",
         f"  residuals  mean stress {result.residual_mean_stress:.3g}"
         f"  line means {result.residual_line_means:.3g}",
@@ -192,6 +198,8 @@ def summary(params: SampleParams, seed: int, result: Result) -> str:
 
 
 def _last(a: np.ndarray) -> float:
+    """The last recorded grid value (a stopped sample's curve is NaN past its stop)."""
+    a = np.asarray(a)[~np.isnan(a)]
     return float(a[-1]) if len(a) else math.nan
 
 

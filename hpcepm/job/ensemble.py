@@ -6,12 +6,12 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-from ..model import variants
+from ..model import stops, variants
 from ..model.sample import SampleParams
 from .errors import JobError
 from .values import as_int, as_number, check_keys, expand_grid, is_int, no_duplicates
 
-ENSEMBLE_KEYS = ("dim", "L", "R", "M", "samples")
+ENSEMBLE_KEYS = ("dim", "L", "R", "M", "samples", "stop")
 
 
 @dataclass(frozen=True)
@@ -23,6 +23,7 @@ class Ensemble:
     R: tuple[float, ...]
     M: tuple[float, ...] | None
     samples: dict[int, int]
+    stop: str = stops.DEFAULT  # the stop rule of its tasks (hpcepm.model.stops); the job's `stop` by default
 
     def canonical(self) -> dict[str, Any]:
         return {
@@ -31,6 +32,7 @@ class Ensemble:
             "R": list(self.R),
             "M": None if self.M is None else list(self.M),
             "samples": {str(L): self.samples[L] for L in self.L},
+            "stop": self.stop,
         }
 
 
@@ -40,8 +42,17 @@ class Ensemble:
         return self.M if self.M is not None else self.R
 
 
-def parse_ensemble(path: str, e: Any, variant: str) -> Ensemble:
-    check_keys(path, e, ENSEMBLE_KEYS, "dim, L, R, M, samples")
+def parse_stop(path: str, value: Any) -> str:
+    """A `stop` value: a declared rule name (JobError with the choices and the closest one otherwise)."""
+    if stops.find(value) is None:
+        raise JobError(path, f"must be one of {', '.join(stops.names())}, got {value!r}{stops.hint(value)}")
+    return value
+
+
+def parse_ensemble(path: str, e: Any, variant: str, stop: str = stops.DEFAULT) -> Ensemble:
+    """One `ensembles` entry; `stop` is the job's rule, which the entry's own `stop` replaces."""
+    check_keys(path, e, ENSEMBLE_KEYS, "dim, L, R, M, samples, stop")
+    stop = parse_stop(f"{path}.stop", e.get("stop", stop))
     decl = variants.get(variant)
     rt = decl.uses_M
     for k in ("dim", "L", "samples") + (("M",) if rt else ("R",)):
@@ -94,7 +105,7 @@ def parse_ensemble(path: str, e: Any, variant: str) -> Ensemble:
                 {"dim": f"{path}.dim", "L": lpath, "R": f"{path}.R", vname: vpath},
                 dim=dim, L=L, R=Rs[0] if rt else v, M=v if rt else None, variant=variant,
             )  # fmt: skip
-    return Ensemble(dim=dim, L=Ls, R=Rs, M=Ms, samples=samples)
+    return Ensemble(dim=dim, L=Ls, R=Rs, M=Ms, samples=samples, stop=stop)
 
 
 def _element_path(path: str, spec: Any, k: int) -> str:

@@ -33,6 +33,15 @@ Conventions (each pinned by a test of the same name in tests/test_job.py):
                                   for R >= 0.05 (2D L = 64, 3D L = 16; 1 as R -> 0), single samples up to
                                   1.39 (3D, R = 0.8), so the plateau window [1.6, 2] lies past yielding
 
+    stop rule                     `stop` (job-wide default, or per ensemble): gamma_max or dn_final
+                                  (hpcepm.model.stops). Not in the model hash: it never changes
+                                  Delta n_max or its strain, and each done row records the rule it ran
+                                  with (obs/stop), so reopening a file whose done rows of a point ran
+                                  with another rule is refused (hpcepm.results.schema.inspect), and a
+                                  point not run yet may change its rule. A stopped sample cannot be
+                                  extended to full curves later (its state past gamma_stop was never
+                                  computed): give the full-curve ensembles their own R values or file
+
 Why gamma_max is job-wide only: a per-ensemble gamma_max would change existing tasks' results without
 changing the model hash (which must not depend on the task list), so a resumed file could mix rows run to
 different strains. One strain grid per file (docs/FORMAT.md).
@@ -55,9 +64,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from ..model import variants
+from ..model import stops, variants
 from ..model.sample import DEFAULT_GAMMA_MAX, PRECISIONS, SampleParams
-from .ensemble import ENSEMBLE_KEYS, Ensemble, parse_ensemble, sample_params
+from .ensemble import ENSEMBLE_KEYS, Ensemble, parse_ensemble, parse_stop, sample_params
 from .errors import JobError, JobWarning
 from .hashes import LEGACY_MAX_THREADS, legacy_hashes, model_sha
 from .memory_check import check_memory, memory_per_worker, physical_memory
@@ -77,7 +86,7 @@ THREADS_ENV = "HPCEPM_THREADS"
 
 JOB_KEYS = (
     "name", "variant", "seed", "gamma_max", "dgamma", "threads", "precision", "output",
-    "snapshots", "avalanches", "max_avalanche_steps", "ensembles",
+    "snapshots", "avalanches", "max_avalanche_steps", "stop", "ensembles",
 )  # fmt: skip
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
@@ -105,6 +114,7 @@ class Job:
     source: str | None = None
     warnings: tuple[str, ...] = field(default=(), compare=False)
     precision: str = "float64"
+    stop: str = stops.DEFAULT  # the job-level default of the ensembles' stop rule
     _tasks: list[Task] = field(default_factory=list, init=False, repr=False, compare=False)
 
     def model(self) -> dict[str, Any]:
@@ -153,15 +163,16 @@ class Job:
             "ensembles": [e.canonical() for e in self.ensembles],
         }
 
-    def params(self, dim: int, L: int, value: float, R: float | None = None) -> SampleParams:
+    def params(self, dim: int, L: int, value: float, R: float | None = None,
+               stop: str | None = None) -> SampleParams:
         """The SampleParams of one ensemble member: value = the control parameter (R, or M for a variant
-        scanning M, whose fixed R is then given)."""
+        scanning M, whose fixed R is then given); stop: its ensemble's rule (default the job's)."""
         rt = variants.get(self.variant).uses_M
         return SampleParams(
             dim=dim, L=L, R=float(R if rt else value), variant=self.variant, M=float(value) if rt else None,
             gamma_max=self.gamma_max, dgamma=self.dgamma, threads=self.threads, precision=self.precision,
             snapshots=self.snapshots, avalanches=self.avalanches,
-            max_avalanche_steps=self.max_avalanche_steps,
+            max_avalanche_steps=self.max_avalanche_steps, stop=self.stop if stop is None else stop,
         )  # fmt: skip
 
     def tasks(self) -> list[Task]:
@@ -251,6 +262,7 @@ def _parse(text: str, base_dir: Path, source: str | None, default_name: str | No
     avalanches = data.get("avalanches", False)
     if not isinstance(avalanches, bool):
         raise JobError("avalanches", f"expected true or false, got {describe(avalanches)}")
+    stop = parse_stop("stop", data.get("stop", stops.DEFAULT))
     mas = data.get("max_avalanche_steps")
     max_avalanche_steps = None if mas is None else as_int("max_avalanche_steps", mas)
     output = data.get("output", f"{name}.h5")
@@ -273,12 +285,13 @@ def _parse(text: str, base_dir: Path, source: str | None, default_name: str | No
     ens_raw = data["ensembles"]
     if not isinstance(ens_raw, list) or not ens_raw:
         raise JobError("ensembles", f"expected a non-empty list of ensembles, got {describe(ens_raw)}")
-    ensembles = tuple(parse_ensemble(f"ensembles[{i}]", e, variant) for i, e in enumerate(ens_raw))
+    ensembles = tuple(parse_ensemble(f"ensembles[{i}]", e, variant, stop) for i, e in enumerate(ens_raw))
 
     job = Job(
         name=name, variant=variant, seed=seed, gamma_max=gamma_max, dgamma=dgamma, threads=threads,
         output=out, text=text, snapshots=snapshots, avalanches=avalanches,
         max_avalanche_steps=max_avalanche_steps, ensembles=ensembles, source=source, precision=precision,
+        stop=stop,
     )  # fmt: skip
     _check_members(job)
     check_memory(job)
@@ -336,7 +349,7 @@ def _build_tasks(job: Job) -> list[Task]:
     for e in job.ensembles:
         for L in e.L:
             for v in e.values:
-                p = job.params(e.dim, L, v, R=e.R[0])
+                p = job.params(e.dim, L, v, R=e.R[0], stop=e.stop)
                 tasks.extend(make_task(p, job.seed, s) for s in range(e.samples[L]))
     tasks.sort(key=lambda t: (t.key[0], t.key[1], t.key[2], t.key[3] if rt else 0.0, t.key[4]))
     return tasks

@@ -11,6 +11,11 @@ uniform elastic load of a trigger is one scalar add instead of a pass over the l
     random_thresholds: every yielding site then draws th = 1 + 0.1 z (z with th <= 0 skipped), after its
                 d was computed with the old threshold.
 
+Stop rule (stops.py): with params.stop = 'dn_final' the loop ends, before the next trigger, as soon as the
+last AQS step left 1 - n <= Delta n_max (stops.answer_final on the recorder's integer counts); the grid
+points below that next trigger are recorded, the later ones stay NaN. Nothing else changes: every step
+before is the same, so Delta n_max and its strain are bitwise those of a run to gamma_max.
+
 An initially unstable state is first relaxed as an avalanche at strain 0 (no trigger). An avalanche still
 unstable after params.step_limit steps raises RuntimeError.
 
@@ -41,7 +46,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from . import variants
+from . import stops, variants
 from .avalanche import _DONE, _sparse_steps, avalanche_increments
 from .memory import draw_block
 from .observables import Recorder, field_mean, invariant_line_means
@@ -106,6 +111,7 @@ class Simulation:
         self._wall = 0.0
         self._cpu = 0.0
         self.done = False
+        self._gamma_stop = math.nan
 
     def _setup(self, params: SampleParams, switch: int | None) -> None:
         if not isinstance(params, SampleParams):
@@ -116,6 +122,8 @@ class Simulation:
         self._N = N
         self._block = draw_block(N)
         self._random_th = variants.get(params.variant).renews_thresholds
+        self._rule = stops.get(params.stop)
+        self._early = not self._rule.full_curves
         self.rec = Recorder(params)
         self._sites = np.zeros(N, dtype=np.int64)  # this step's yielding sites, then the scan's output
         self._d = np.zeros(min(N, max(self.prop.k_star, 64)))  # increments; grown for larger steps
@@ -254,6 +262,12 @@ class Simulation:
                     rec.record_before(math.inf, self.s)
                     self.done = True
                     self._reached = p.gamma_max
+                    self._gamma_stop = p.gamma_max
+                    break
+                if self._early and stops.answer_final(rec.jmax, rec.nmax, rec.per_line):
+                    self.done = True  # Delta n_max is final: no later step can exceed it
+                    self._gamma_stop = self._gload
+                    self._reached = max(self._reached, self._gload)
                     break
                 if g_next > target:
                     break
@@ -321,6 +335,8 @@ class Simulation:
             snapshot_counts=rec.snap_counts.reshape((-1,) + shape).copy() if p.snapshots else None,
             avalanches=rec.avalanche_array() if p.avalanches else None,
             extra=compute_extras(self),
+            stop=self._rule.code,
+            gamma_stop=self._gamma_stop,
         )
 
     # ---- saved state -------------------------------------------------------------------------------------
@@ -336,6 +352,7 @@ class Simulation:
             "reached": np.array(self._reached),
             "relaxed": np.array(self._relaxed),
             "done": np.array(self.done),
+            "gamma_stop": np.array(self._gamma_stop),
             "dsum": np.array(self._dsum),
             "mean0": np.array(self._mean0),
             "lines0": self._lines0.copy(),
@@ -378,6 +395,7 @@ class Simulation:
             self._reached = float(np.asarray(state["reached"]))
             self._relaxed = bool(np.asarray(state["relaxed"]))
             self.done = bool(np.asarray(state["done"]))
+            self._gamma_stop = float(np.asarray(state.get("gamma_stop", math.nan)))
             self._dsum = float(np.asarray(state["dsum"]))
             self._mean0 = float(np.asarray(state["mean0"]))
             self._lines0 = _exact(state, "lines0", (2 * params.L,), np.float64)

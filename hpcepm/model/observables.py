@@ -128,6 +128,12 @@ class Recorder:
     def n(self) -> float:
         return self.nmax / self.per_line
 
+    @property
+    def jmax(self) -> int:
+        """Delta n_max in sites of a line (dn_max = jmax / per_line, exactly: jmax <= per_line < 2^53),
+        -1 before the first AQS step."""
+        return -1 if math.isnan(self.dn_max) else int(round(self.dn_max * self.per_line))
+
     def record_before(self, g_next: float, s: np.ndarray) -> None:
         """Record every grid point and snapshot at a strain < g_next: the next trigger happens at g_next,
         so their values are final. `s` is the offset-free field (sigma = s + gamma)."""

@@ -115,6 +115,14 @@ BUILTIN: tuple[Output, ...] = (
     Output("dsig_initial", "f8", "scalar", "obs", "1",
            "stress drop of the relaxation of the initial state at gamma = 0 (0: stable start)",
            math.nan, source="attr"),
+    # The stop rule (hpcepm.model.stops). Not required: files written before it lack it; their done rows read
+    # stop = -1 (stops.LEGACY_CODE), which means a run to gamma_max.
+    Output("stop", "i4", "scalar", "obs", "1",
+           "code of the stop rule the sample ran with (0 gamma_max: full curves; 1 dn_final: ended once "
+           "Delta n_max was final)", -1, source="attr", read_as="i8"),
+    Output("gamma_stop", "f8", "scalar", "obs", "strain",
+           "strain of the last AQS step run (gamma_max for a sample run to gamma_max)", math.nan,
+           source="attr"),
     _builtin("wall_s", "f8", "scalar", "tasks", "s", "wall-clock time of the task's engine run", run=True),
     _builtin("cpu_s", "f8", "scalar", "tasks", "s", "CPU time of the task's engine run (all threads)",
              run=True),

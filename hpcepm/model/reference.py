@@ -115,6 +115,8 @@ class ReferenceSimulation:
         """`state` = (sigma, thresholds) replaces the drawn initial state (hand-built test cases)."""
         if not isinstance(params, SampleParams):
             raise ValueError(f"params must be a SampleParams, got {type(params).__name__}")
+        if params.stop != "gamma_max":  # its check is the full run's avalanche list (tests/test_stops.py)
+            raise ValueError(f"the reference implementation runs to gamma_max only, got stop={params.stop!r}")
         self.params = params
         # G is even, so Ghat is real; its rfftn half-spectrum is the first L//2 + 1 entries of the last axis.
         self.ghat = np.ascontiguousarray(reference_ghat(params.dim, params.L)[..., : params.L // 2 + 1])

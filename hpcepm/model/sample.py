@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from . import variants
+from . import stops, variants
 from .kernel import check_shape
 from .variants import DEFAULT_R_RANDOM_THRESHOLDS  # noqa: F401 - re-exported for hpcepm/cli/run.py
 
@@ -41,6 +41,9 @@ class SampleParams:
     snapshots: strains at which to record per-site plastic-event counts (each in [0, gamma_max]).
     avalanches: keep the list of avalanches (strain, events, distinct sites, stress drop, n jump).
     max_avalanche_steps: a runaway avalanche raises RuntimeError after this many steps (None: 100 N + 1000).
+    stop: when the sample ends, a rule declared in stops.py: 'gamma_max' (full curves) or 'dn_final' (at the
+    first AQS step after which 1 - n <= Delta n_max, which is then final; or at gamma_max). Part of the
+    model: it changes the stored curves and Delta sigma_max, never Delta n_max or its strain.
     """
 
     dim: int
@@ -55,6 +58,7 @@ class SampleParams:
     snapshots: tuple[float, ...] = ()
     avalanches: bool = False
     max_avalanche_steps: int | None = None
+    stop: str = stops.DEFAULT
 
     def __post_init__(self) -> None:
         check_shape(self.dim, self.L)
@@ -92,6 +96,7 @@ class SampleParams:
         object.__setattr__(self, "snapshots", snaps)
         if self.max_avalanche_steps is not None and self.max_avalanche_steps < 1:
             raise ValueError(f"max_avalanche_steps must be >= 1, got {self.max_avalanche_steps!r}")
+        stops.get(self.stop)  # ValueError naming the declared rules
 
     @property
     def N(self) -> int:
@@ -152,6 +157,8 @@ class Result:
     residual_line_means: max drift of the row/column (2D), x-/y-plane (3D) mean differences.
     snapshot_counts: (S, L, ..., L) int32 per-site plastic-event counts at `snapshot_gamma`, if asked.
     avalanches: AVALANCHE_DTYPE records, if asked.
+    stop, gamma_stop: the stop rule's code and the strain at which the sample ended (hpcepm.model.stops);
+    a stopped sample's curves are NaN past the next trigger, its dsig_max is the maximum up to gamma_stop.
     extra: values of the outputs declared with source "extra" (hpcepm.model.outputs), by name; filled by
     Simulation.result() from each one's compute function. The attributes above are the built-in outputs.
     """
@@ -175,6 +182,8 @@ class Result:
     dn_initial: float = 0.0  # jump of n in the relaxation of an unstable start at gamma = 0 (not a step)
     dsig_initial: float = 0.0  # its stress drop; both 0 for a stable start (observables.py)
     extra: dict[str, Any] = field(default_factory=dict)
+    stop: int = 0  # code of the stop rule the sample ran with (stops.py); 0: gamma_max
+    gamma_stop: float = math.nan  # strain of the last AQS step run (gamma_max for a run to gamma_max)
 
     def to_json_dict(self) -> dict[str, Any]:
         """A JSON-serializable dict (arrays as lists)."""

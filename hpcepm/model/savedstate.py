@@ -28,6 +28,7 @@ def model_params(blob: bytes) -> dict:
         raise ValueError("state entry 'params_json' is not JSON") from None
     d.pop("threads", None)
     d.setdefault("precision", "float64")
+    d.setdefault("stop", "gamma_max")  # states saved before the stop rule existed ran to gamma_max
     return d
 
 

@@ -318,7 +318,9 @@ def inspect(path: str | Path, info: JobInfo, tasks: Sequence[Any]) -> tuple[list
         broken = [c.path for c in lacking if c.required]
         if broken:
             raise StoreError(f"output {path}: broken result file, no {', '.join(broken)}")
-        have = set(file_keys(f))
+        keys = file_keys(f)
+        have = set(keys)
+        _check_stop_rules(f, path, keys, tasks)
     return [i for i, t in enumerate(tasks) if key_str(t.key) not in have], [c.path for c in lacking]
 
 
@@ -332,6 +334,26 @@ __all__ = [
     "format_problem",
     "check_format", "check_compatible", "inspect",
 ]
+
+
+def _check_stop_rules(f: Any, path: str | Path, keys: list[str], tasks: Sequence[Any]) -> None:
+    """Refuse a file whose done rows ran with another stop rule than this job gives their task: a point
+    must never mix stopped and full samples silently (hpcepm.model.stops; a file without obs/stop ran
+    every sample to gamma_max)."""
+    from ..model import stops
+
+    want = {key_str(t.key): stops.get(t.params.stop).code for t in tasks}
+    done = f[STATUS.path][:] == DONE
+    codes = f["obs/stop"][:] if "obs/stop" in f else np.full(len(keys), stops.LEGACY_CODE)
+    bad = [(k, stops.by_code(c).name) for k, c, d in zip(keys, codes, done, strict=True)
+           if d and k in want and stops.by_code(c).code != want[k]]
+    if bad:
+        k, had = bad[0]
+        now = next(t.params.stop for t in tasks if key_str(t.key) == k)
+        raise StoreError(
+            f"output {path}: {len(bad)} done task(s) ran with another stop rule than this job gives them "
+            f"(e.g. {k}: done with stop {had}, the job says stop {now}); a point cannot mix the rules and a "
+            "stopped sample cannot be continued: restore the ensemble's stop, or use another output path")
 
 
 def _accepted_hashes(info: JobInfo) -> frozenset[str]:

@@ -12,11 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..model import stops
 from .schema import DONE, STATUS, STATUS_NAMES, attr_str, check_format, file_keys, open_ro
 from .sidecar import checkpoint_keys
 
 # The --status columns, in print order.
-SUMMARY_COLUMNS = ("total", "done", "pending", "checkpointed", "failed", "ckpt_files")
+# stopped: done rows that ended before gamma_max by their stop rule (hpcepm.model.stops), counted in done too.
+SUMMARY_COLUMNS = ("total", "done", "stopped", "pending", "checkpointed", "failed", "ckpt_files")
 
 
 @dataclass
@@ -50,13 +52,16 @@ def summary(path: str | Path) -> Summary:
         dim, L, status = t["dim"][:], t["L"][:], t[STATUS.name][:]
         hosts = sorted({h.decode() for h in t["host"][:] if h})
         keys = file_keys(f)
+        codes = f["obs/stop"][:] if "obs/stop" in f else np.full(len(keys), stops.LEGACY_CODE)
+        early = [not stops.by_code(c).full_curves for c in codes]
         info = tuple(attr_str(f.attrs.get(k, "")) for k in ("job_name", "job_hash", "created", "updated"))
     ck = checkpoint_keys(path)
     rows: dict[tuple[int, int], dict[str, int]] = {}
-    for d, l_, s, k in zip(dim, L, status, keys, strict=True):
+    for d, l_, s, k, e in zip(dim, L, status, keys, early, strict=True):
         c = rows.setdefault((int(d), int(l_)), {"total": 0, **{n: 0 for n in STATUS_NAMES.values()},
-                                                "ckpt_files": 0})
+                                                "stopped": 0, "ckpt_files": 0})
         c["total"] += 1
+        c["stopped"] += int(e and int(s) == DONE)
         c[STATUS_NAMES.get(int(s), "pending")] += 1
         c["ckpt_files"] += int(k in ck and int(s) != DONE)
     return Summary(str(path), *info, rows=dict(sorted(rows.items())), hosts=hosts)
