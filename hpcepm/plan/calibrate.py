@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from ..model import stops
 from .costmodel import CalibrationError, CostModel, build
 from .counts import COUNTS, FILE_COUNTS, Point
 
@@ -93,7 +94,8 @@ def extend(base: CostModel, pts: list[Point]) -> CostModel:
 
 
 def points_from_results(path: str) -> list[Point]:
-    """One Point per (dim, L, R/M, threads) of the done rows of a result file (module docstring)."""
+    """One Point per (dim, L, R/M, threads, stop rule) of the done rows of a result file (module docstring;
+    a file written before obs/stop ran every sample to gamma_max)."""
     from ..analysis.reader import ResultFileError, _open
 
     try:
@@ -118,6 +120,8 @@ def points_from_results(path: str) -> list[Point]:
         variant = f.attrs.get("variant", "standard")
         variant = variant.decode() if isinstance(variant, bytes) else str(variant)
         gamma = float(f.attrs.get("gamma_max", np.asarray(f["grid/gamma"][-1])))
+        codes = np.asarray(f["obs/stop"][...]) if "obs/stop" in f else np.full(st.shape, stops.LEGACY_CODE)
+    rule = [stops.by_code(c).name for c in codes]
     # done rows with a time and real counters (a row without events cannot be an engine run)
     done = np.flatnonzero((st == 1) & np.isfinite(cols["cpu_s"]) & (cols["cpu_s"] > 0) & (cols["events"] > 0))
     if done.size == 0:
@@ -132,11 +136,11 @@ def points_from_results(path: str) -> list[Point]:
     keys: dict[tuple, list[int]] = {}
     for i in done:
         keys.setdefault(
-            (int(cols["dim"][i]), int(cols["L"][i]), float(x[i]), int(cols["threads"][i])), []
+            (int(cols["dim"][i]), int(cols["L"][i]), float(x[i]), int(cols["threads"][i]), rule[i]), []
         ).append(int(i))
     base, _ = base_model()  # its slow-down factors de-rate the rows' times
     out = []
-    for (dim, L, xv, threads), rows in sorted(keys.items()):
+    for (dim, L, xv, threads, stop), rows in sorted(keys.items()):
         rows_a = np.array(rows)
         tcol = cols["wall_s"] if threads > 1 else cols["cpu_s"]
         ts = []
@@ -159,6 +163,7 @@ def points_from_results(path: str) -> list[Point]:
                 float(ts_a.mean()),
                 float(ts_a.std(ddof=1)) if len(rows) > 1 else 0.0,
                 source=Path(path).name,
+                stop=stop,
             )
         )
     return out
@@ -203,9 +208,11 @@ def profile_run(
     gammas: Sequence[float],
     variant: str = "standard",
     threads: int = 1,
+    stop: str = "gamma_max",
 ) -> list[dict[str, Any]]:
     """One engine sample advanced through `gammas`: cumulative counters, events of sparse steps
-    (SparseEventProbe) and CPU/wall seconds at each."""
+    (SparseEventProbe) and CPU/wall seconds at each. With stop dn_final the sample may end before a strain
+    of `gammas`: the later records repeat its final counts (and its gamma_stop is recorded)."""
     from ..model.engine import Simulation
     from ..model.sample import DEFAULT_R_RANDOM_THRESHOLDS, SampleParams
 
@@ -219,6 +226,7 @@ def profile_run(
         gamma_max=max(gammas),
         dgamma=min(0.01, min(gammas)),
         threads=threads,
+        stop=stop,
     )
     seed = np.random.SeedSequence(CALIBRATION_SEED, spawn_key=(dim, L, int(round(x * 1e9)), sample))
     sim = Simulation(params, seed)
@@ -236,6 +244,7 @@ def profile_run(
                     "cpu": cpu,
                     "wall": wall,
                     "sparse_events": probe.events,
+                    "gamma_stop": sim.gamma if sim.done else g,
                     **{c: int(sim.rec.counters[c]) for c in FILE_COUNTS},
                 }
             )
@@ -250,9 +259,12 @@ def engine_points(
     variant: str = "standard",
     threads: int = 1,
     log: Callable[[str], None] | None = None,
+    rules: Sequence[str] = ("gamma_max", "dn_final"),
 ) -> list[Point]:
     """Calibration points from engine runs on this machine (one warm-up run per shape first, so that
-    kernel, FFT plan and plane table are built before anything is timed, as in a campaign worker)."""
+    kernel, FFT plan and plane table are built before anything is timed, as in a campaign worker). For
+    each stop rule other than gamma_max, the same seeds are run again with it to max(gammas): one point
+    per (D, L, x) at that strain, whose counts average over the stop strains of its samples."""
     from ..model.engine import warm_up
 
     warm_up()
@@ -262,8 +274,9 @@ def engine_points(
             profile_run(dim, L, xs[len(xs) // 2], 10**6, (min(gammas),), variant, threads)  # builds caches
             t0 = time.perf_counter()
             for x in xs:
-                runs = [profile_run(dim, L, x, s, gammas, variant, threads) for s in range(samples)]
-                for k, g in enumerate(sorted(gammas)):
+                runs = ([profile_run(dim, L, x, s, gammas, variant, threads) for s in range(samples)]
+                        if "gamma_max" in rules else [])
+                for k, g in enumerate(sorted(gammas) if runs else ()):
                     ts = np.array([r[k]["cpu" if threads == 1 else "wall"] for r in runs])
                     counts = {c: float(np.mean([r[k][c] for r in runs])) for c in COUNTS}
                     pts.append(
@@ -281,6 +294,14 @@ def engine_points(
                             "engine",
                         )
                     )
+                for rule in (r for r in rules if r != "gamma_max"):
+                    ends = [profile_run(dim, L, x, s, (max(gammas),), variant, threads, rule)[-1]
+                            for s in range(samples)]
+                    ts = np.array([r["cpu" if threads == 1 else "wall"] for r in ends])
+                    pts.append(Point(variant, dim, L, x, max(gammas), threads, samples,
+                                     {c: float(np.mean([r[c] for r in ends])) for c in COUNTS},
+                                     float(ts.mean()), float(ts.std(ddof=1)) if samples > 1 else 0.0,
+                                     "engine", rule))
             if log:
                 log(
                     f"engine runs D={dim} L={L}: {len(xs)} x {samples} samples to gamma {max(gammas):g} "
@@ -374,6 +395,37 @@ def calibrate_here(
     return model, path
 
 
+def remeasure_stops(path: str | Path, samples: int = 8, rules: Sequence[str] = ("dn_final",),
+                    log: Callable[[str], None] | None = print) -> CostModel:
+    """Run the engine points of the stop rules `rules` again (on the full points' shapes and x values), with
+    full runs of the two largest L as their timing reference, and refit, keeping everything else of the
+    calibration at `path`. Saved over `path`."""
+    old = CostModel.load(path)
+    keep = [p for p in old.points if p.stop == "gamma_max" and not p.source.startswith("engine:")]
+    eng = [p for p in keep if p.source == "engine"]
+    shapes: dict[int, list[int]] = {}
+    for p in eng:
+        shapes.setdefault(p.dim, [])
+        if p.L not in shapes[p.dim]:
+            shapes[p.dim].append(p.L)
+    xs = sorted({p.x for p in eng})
+    gammas = (max(p.gamma for p in eng),)
+    pts = engine_points({d: sorted(Ls) for d, Ls in shapes.items()}, xs, samples, gammas, log=log,
+                        rules=rules)
+    # the full runs of the two largest L again, timed in this session: the stopped runs' time factor is
+    # their ratio to these (this machine may not be the one of the saved full points)
+    top = {d: sorted(Ls)[-2:] for d, Ls in shapes.items()}
+    pts += engine_points(top, xs, max(2, samples // 4), gammas, log=log, rules=("gamma_max",))
+    tag = f"engine:stops-{machine_meta()['date'][:10]}"
+    for p in pts:
+        p.source = tag
+    meta = dict(old.meta)
+    meta["stops_measured"] = machine_meta() | {"samples": samples, "rules": list(rules)}
+    model = build(keep + pts, old.units, old.slowdown, meta)
+    model.save(path)
+    return model
+
+
 def baseline_of(model: CostModel) -> int:
     v = model.meta.get("baseline_rss")
     return int(v) if v else 200 * 2**20
@@ -408,7 +460,8 @@ def remeasure_units(
 
 def main(argv: list[str] | None = None) -> int:
     """python -m hpcepm.plan.calibrate [--out PATH] [--samples N]: calibrate_here from the shell (the
-    packaged calibration.json was made with --out hpcepm/plan/calibration.json --samples 4)."""
+    packaged calibration.json was made with --out hpcepm/plan/calibration.json --samples 4, its stopped-run
+    points with --stops-only --samples 8)."""
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m hpcepm.plan.calibrate")
@@ -420,7 +473,15 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="measure the unit times again and refit, keeping the engine points and slow-down of --out",
     )
+    ap.add_argument(
+        "--stops-only",
+        action="store_true",
+        help="run the engine points of the stop rules (dn_final) again and refit, keeping the rest of --out",
+    )
     a = ap.parse_args(argv)
+    if a.stops_only:
+        remeasure_stops(a.out or user_calibration_path(), samples=a.samples)
+        return 0
     if a.units_only:
         remeasure_units(a.out or user_calibration_path(), passes=a.passes)
         return 0

@@ -27,6 +27,15 @@ largest L at each (variant, D, gamma_max); terms are dropped when there are fewe
 r ln N) or L (r ln N). x outside the fitted range is clamped to it. Between calibrated strains the counts
 are interpolated linearly in gamma, beyond the largest they grow at the rate between the last two.
 
+Stop rules (hpcepm.model.stops): the counts of samples stopped by dn_final are fitted apart, with the same
+form, on points of stopped runs (`counts` key "variant/D/dn_final"): their mean is that of C(gamma_stop)
+over the stop-strain distribution of each (D, L, x), measured whole rather than composed from a fitted
+stop strain and the full runs' C(gamma), which are far from linear in gamma around yield. A stopped
+sample never costs more than one run to gamma_max, so the prediction is min(stopped, full) per count.
+The machine terms are fitted on full runs only (the validated fit); stopped runs use them times one
+factor per D fitted to the stopped engine points (`machine` key "D/dn_final"). Result files rescale both
+by one factor, fitted to all their rows, each against the terms of its own rule.
+
 Uncertainty of the predicted mean (one standard deviation, relative), in quadrature:
     counts     for each count, the fit's standard error at (N, x) and an extrapolation term k_c ln(N / N_top)
                (N_top the largest calibrated N), k_c = |error| / ln(N_top / N_next) of the same fit made
@@ -57,6 +66,9 @@ from .units import UNIT_NAMES, interp_lin_logx, interp_loglog
 MIN_FIT_N, MIN_FIT_T = 4096, 0.005  # points of the machine fit (timer noise, start-up below)
 FORMAT = "hpcepm-plan-calibration"
 FORMAT_VERSION = 1
+# Point.source of engine runs: "engine" (the machine fit's), "engine:<tag>" (timed in another session,
+# e.g. the stopped runs and their full references of --stops-only: they enter the counts, not that fit)
+ENGINE = "engine"
 GAMMA_EXTRAP = 0.10  # relative uncertainty per unit strain beyond the calibrated gamma range
 
 
@@ -211,22 +223,28 @@ class CostModel:
         return 1.0 + (F - 1.0) * min(1.0, (busy - 1) / (P - 1))
 
     # ---- counts
-    def _count_fits(self, variant: str, dim: int) -> tuple[dict[str, dict[str, CountFit]], list[str]]:
-        key = f"{variant}/{dim}"
+    def _count_fits(self, variant: str, dim: int, stop: str = "gamma_max"
+                    ) -> tuple[dict[str, dict[str, CountFit]], list[str]]:
+        key = _ckey(variant, dim, stop)
         if key in self.counts:
             return self.counts[key], []
-        alt = f"standard/{dim}"
+        alt = _ckey("standard", dim, stop)
         if alt in self.counts:
             return self.counts[alt], [
-                f"no counts calibrated for variant {variant}: those of standard are used "
-                "(calibrate with a pilot of this variant)"
+                f"no counts calibrated for variant {variant}"
+                + ("" if stop == "gamma_max" else f", stop {stop}")
+                + ": those of standard are used (calibrate with a pilot of this variant)"
             ]
-        raise CalibrationError(f"the calibration has no counts for D={dim}")
+        raise CalibrationError(f"the calibration has no counts for D={dim}"
+                               + ("" if stop == "gamma_max" else f" with stop {stop}"))
 
     def predict_counts(
-        self, variant: str, dim: int, L: int, x: float, gamma: float
+        self, variant: str, dim: int, L: int, x: float, gamma: float, stop: str = "gamma_max"
     ) -> tuple[dict[str, tuple[float, float]], list[str]]:
-        """{count: (mean, relative se)} at gamma_max = gamma (module docstring)."""
+        """{count: (mean, relative se)} at gamma_max = gamma, for samples of stop rule `stop` (module
+        docstring)."""
+        if stop != "gamma_max":
+            return self._predict_stopped(variant, dim, L, x, gamma, stop)
         fits, notes = self._count_fits(variant, dim)
         gs = sorted(float(g) for g in fits)
         N = L**dim
@@ -267,6 +285,20 @@ class CostModel:
         b = at(gs[0])
         return {c: (b[c][0] * gamma / gs[0], math.hypot(b[c][1], GAMMA_EXTRAP)) for c in COUNTS}, notes
 
+    def _predict_stopped(self, variant: str, dim: int, L: int, x: float, gamma: float, stop: str
+                         ) -> tuple[dict[str, tuple[float, float]], list[str]]:
+        """Counts of stopped samples: the stopped fit at its calibrated gamma_max nearest to `gamma`, capped
+        per count by the full run's counts at `gamma` (a stopped sample never does more)."""
+        fits, notes = self._count_fits(variant, dim, stop)
+        g = min(fits, key=lambda k: abs(float(k) - gamma))
+        N = L**dim
+        full, n2 = self.predict_counts(variant, dim, L, x, gamma)
+        out = {}
+        for c in COUNTS:
+            m, se = fits[g][c].predict(N, x)
+            out[c] = (m, se) if m <= full[c][0] else full[c]
+        return out, notes + [m for m in n2 if m not in notes]
+
     # ---- time
     def predict(
         self,
@@ -277,14 +309,26 @@ class CostModel:
         threads: int = 1,
         busy: int = 1,
         variant: str = "standard",
+        stop: str = "gamma_max",
     ) -> Prediction:
-        """Mean seconds per sample of one worker, with its uncertainty (module docstring)."""
-        counts, notes = self.predict_counts(variant, dim, L, x, gamma)
+        """Mean seconds per sample of one worker, with its uncertainty (module docstring). A stopped sample
+        is never predicted dearer than a full one (its counts are capped, and so is its time)."""
+        if stop != "gamma_max":
+            full = self.predict(dim, L, x, gamma, threads, busy, variant)
+            pr = self._predict(dim, L, x, gamma, threads, busy, variant, stop)
+            return pr if pr.seconds <= full.seconds else full
+        return self._predict(dim, L, x, gamma, threads, busy, variant, stop)
+
+    def _predict(self, dim: int, L: int, x: float, gamma: float, threads: int, busy: int, variant: str,
+                 stop: str) -> Prediction:
+        counts, notes = self.predict_counts(variant, dim, L, x, gamma, stop)
         u, n2 = self.unit_times(dim, L, threads)
         notes += n2
         m = self.machine.get(str(dim))
         if m is None:
             raise CalibrationError(f"the calibration has no time fit for D={dim}")
+        if stop != "gamma_max":
+            m = self.machine.get(f"{dim}/{stop}", m)
         slow = self.slowdown_factor(dim, L, busy)
         c = {k: v[0] for k, v in counts.items()}
         t = m_pred(m, c, u, slow)
@@ -306,7 +350,7 @@ class CostModel:
         """p's mean counts, with sparse_events estimated (module docstring) where p lacks it."""
         if math.isfinite(p.counts.get("sparse_events", math.nan)):
             return p.counts
-        pc, _ = self.predict_counts(p.variant, p.dim, p.L, p.x, p.gamma)
+        pc, _ = self.predict_counts(p.variant, p.dim, p.L, p.x, p.gamma, p.stop)
         ratio = pc["sparse_events"][0] / max(pc["events"][0], 1e-9)
         return {**p.counts, "sparse_events": min(1.0, ratio) * p.counts["events"]}
 
@@ -371,6 +415,11 @@ def _gkey(g: float) -> str:
     return f"{g:.6g}"
 
 
+def _ckey(variant: str, dim: int, stop: str = "gamma_max") -> str:
+    """The `counts` key: "variant/D" for runs to gamma_max (as before stop rules), "variant/D/stop" else."""
+    return f"{variant}/{dim}" if stop == "gamma_max" else f"{variant}/{dim}/{stop}"
+
+
 def build(
     points: list[Point],
     units: dict,
@@ -382,12 +431,15 @@ def build(
     the machine of `units` and fit lam, tau_T; result-file points only rescale them (`scale_machine`),
     on top of `machine_prior` where a dimension has no engine points."""
     model = CostModel(units, slowdown, points, {}, {}, {}, meta)
-    groups: dict[tuple[str, int, str], list[Point]] = {}
+    groups: dict[tuple[str, int, str, str], list[Point]] = {}
     for p in points:
-        groups.setdefault((p.variant, p.dim, _gkey(p.gamma)), []).append(p)
-    fallback: dict[tuple[str, int], dict[str, CountFit]] = {}
-    for (variant, dim, g), pts in sorted(
-        groups.items(), key=lambda kv: (kv[0][0], kv[0][1], float(kv[0][2]))
+        if p.stop == "gamma_max" and p.source.startswith(ENGINE + ":"):
+            continue  # a timing reference of stopped runs (their seeds repeat the fit's own samples)
+        groups.setdefault((p.variant, p.dim, _gkey(p.gamma), p.stop), []).append(p)
+    fallback: dict[tuple[str, int, str], dict[str, CountFit]] = {}
+    for (variant, dim, g, stop), pts in sorted(
+        groups.items(),
+        key=lambda kv: (kv[0][3] != "gamma_max", kv[0][3], kv[0][0], kv[0][1], float(kv[0][2])),
     ):
         fits = {}
         for c in COUNTS:
@@ -395,50 +447,92 @@ def build(
             if len({p.L for p in have}) >= 1:
                 fits[c] = fit_count(have, c)
         if "sparse_events" not in fits:  # result files only: the nearest calibrated strain's fit
-            near = fallback.get((variant, dim)) or fallback.get(("standard", dim))
+            near = next((fallback[k] for k in ((variant, dim, stop), ("standard", dim, stop),
+                                               (variant, dim, "gamma_max"), ("standard", dim, "gamma_max"))
+                         if k in fallback), None)
             if near is None:
                 continue
             fits["sparse_events"] = near["sparse_events"]
-        fallback[(variant, dim)] = fits
-        model.counts.setdefault(f"{variant}/{dim}", {})[g] = fits
+        fallback[(variant, dim, stop)] = fits
+        model.counts.setdefault(_ckey(variant, dim, stop), {})[g] = fits
     for dim in sorted({p.dim for p in points}):
 
         def units_of(p: Point) -> dict[str, float]:
             return model.unit_times(p.dim, p.L, p.threads)[0]
 
-        eng = [p for p in points if p.dim == dim and p.source == "engine"]
-        other = [p for p in points if p.dim == dim and p.source != "engine"]
+        eng = [p for p in points if p.dim == dim and p.source == ENGINE and p.stop == "gamma_max"]
+        other = [p for p in points if p.dim == dim and not p.source.startswith(ENGINE)]
         if eng:
             m = fit_machine(eng, units_of, model.counts_of)
         elif machine_prior and str(dim) in machine_prior:
             m = MachineFit(**machine_prior[str(dim)].to_json())
         else:
             raise CalibrationError(f"no timings to fit the machine terms of D={dim}")
+        # Stopped runs: the full runs' terms times one factor, the ratio of how the stopped engine points
+        # and the full ones timed with them (same machine, same session: source "engine:<tag>") stand to
+        # the full machine fit; without such full points, the stopped points' own ratio. Kept from the
+        # prior where this calibration has none.
+        stop_m: dict[str, MachineFit] = {}
+        for rule in sorted({p.stop for p in points if p.stop != "gamma_max"}):
+            se = [p for p in points if p.dim == dim and p.source.startswith(ENGINE) and p.stop == rule]
+            if not se:
+                continue
+            mu, rms = machine_factor(se, lambda p, m=m: m, units_of, model.counts_of)
+            ref = [p for p in points if p.dim == dim and p.stop == "gamma_max" and p.source != ENGINE
+                   and p.source in {q.source for q in se}]
+            mu0 = machine_factor(ref, lambda p, m=m: m, units_of, model.counts_of)[0] if ref else 0.0
+            what = (f"x{math.exp(mu - mu0):.3g} = {rule} / full engine points timed together "
+                    f"({len(se)} / {len(ref)})" if ref else f"x{math.exp(mu):.3g} fitted to {len(se)} {rule} "
+                    "engine point(s)")
+            stop_m[rule] = _rescaled(m, mu - mu0, rms, se, what)
+        for key, prior in (machine_prior or {}).items():
+            d, _, rule = key.partition("/")
+            if rule and int(d) == dim and rule not in stop_m:
+                stop_m[rule] = MachineFit(**prior.to_json())
         if other:
-            m = scale_machine(m, other, units_of, model.counts_of)
+            def machine_of(p: Point, m=m, stop_m=stop_m) -> MachineFit:
+                return stop_m.get(p.stop, m)
+
+            mu, rms = machine_factor(other, machine_of, units_of, model.counts_of)
+            where = f"x{math.exp(mu):.3g} fitted to {len(other)} result-file point(s)"
+            m = _rescaled(m, mu, rms, other, where)
+            stop_m = {r: _rescaled(v, mu, rms, other, where) for r, v in stop_m.items()}
+        for rule, v in stop_m.items():
+            model.machine[f"{dim}/{rule}"] = v
         model.machine[str(dim)] = m
         rel = [
             p.t_sd / p.t
             for p in points
-            if p.dim == dim and p.n >= 2 and p.t >= MIN_FIT_T and p.N >= MIN_FIT_N
+            if p.dim == dim and p.n >= 2 and p.t >= MIN_FIT_T and p.N >= MIN_FIT_N and p.stop == "gamma_max"
         ]
         model.cv[str(dim)] = float(np.sqrt(np.mean(np.square(rel)))) if rel else 0.2
     return model
 
 
-def scale_machine(m: MachineFit, pts: list[Point], units_of, counts_of) -> MachineFit:
-    """One factor on lam and tau_T fitted to result-file timings (in log, weighted by samples): their
-    machine may be another. Only the two largest L of the files count (nearest to the sizes the plan
-    extrapolates to). The residual scatter replaces rel_rms where it is larger."""
+def machine_factor(pts: list[Point], machine_of, units_of, counts_of) -> tuple[float, float]:
+    """(mu, rms): the weighted (samples) mean and scatter of ln(t / predicted) over the points of the two
+    largest L (nearest to the sizes the plan extrapolates to), each against machine_of(point)."""
     Ls = sorted({p.L for p in pts})
     pts = [p for p in pts if p.L in Ls[-2:]]
-    out = MachineFit(**m.to_json())
-    ln_ratio = np.array([math.log(p.t / m_pred(m, counts_of(p), units_of(p))) for p in pts])
+    ln_ratio = np.array([math.log(p.t / m_pred(machine_of(p), counts_of(p), units_of(p))) for p in pts])
     w = np.array([float(p.n) for p in pts])
     mu = float(np.sum(w * ln_ratio) / np.sum(w))
+    return mu, math.sqrt(float(np.sum(w * (ln_ratio - mu) ** 2) / np.sum(w)))
+
+
+def _rescaled(m: MachineFit, mu: float, rms: float, pts: list[Point], where: str) -> MachineFit:
+    out = MachineFit(**m.to_json())
     out.lam, out.tau_T = m.lam * math.exp(mu), m.tau_T * math.exp(mu)
-    resid = ln_ratio - mu
-    out.rel_rms = math.sqrt(max(float(np.sum(w * resid**2) / np.sum(w)), m.rel_rms**2))
+    out.rel_rms = max(rms, m.rel_rms)
     out.N_top = max(m.N_top, float(max(p.N for p in pts)))
-    out.source = f"{m.source}; x{math.exp(mu):.3g} fitted to {len(pts)} result-file point(s)"
+    out.source = f"{m.source}; {where}"
     return out
+
+
+def scale_machine(m: MachineFit, pts: list[Point], units_of, counts_of) -> MachineFit:
+    """One factor on lam and tau_T fitted to timings of another kind (in log, weighted by samples): result
+    files, whose machine may be another, or stopped runs. Only the two largest L of the points count. The
+    residual scatter replaces rel_rms where it is larger."""
+    mu, rms = machine_factor(pts, lambda p: m, units_of, counts_of)
+    kind = "result-file point(s)" if not pts[0].source.startswith(ENGINE) else f"{pts[0].stop} engine point(s)"
+    return _rescaled(m, mu, rms, pts, f"x{math.exp(mu):.3g} fitted to {len(pts)} {kind}")

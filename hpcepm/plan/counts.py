@@ -28,7 +28,8 @@ TOP_L = 3  # the counts are fitted on this many of the largest L
 
 @dataclass
 class Point:
-    """Per-point means of calibration samples: one (variant, dim, L, x, gamma, threads)."""
+    """Per-point means of calibration samples: one (variant, dim, L, x, gamma, threads, stop). gamma is the
+    samples' gamma_max; with stop dn_final they ended earlier, at their own gamma_stop."""
 
     variant: str
     dim: int
@@ -41,6 +42,7 @@ class Point:
     t: float  # mean seconds per sample (cpu_s with one thread, wall_s otherwise), already / s(busy)
     t_sd: float  # sample standard deviation of t
     source: str = "engine"  # "engine" (units' machine) or a result file
+    stop: str = "gamma_max"  # the stop rule its samples ran with (hpcepm.model.stops)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -54,6 +56,7 @@ class Point:
             "t": self.t,
             "t_sd": self.t_sd,
             "source": self.source,
+            "stop": self.stop,
             **{c: self.counts[c] for c in COUNTS if math.isfinite(self.counts.get(c, math.nan))},
         }
 
@@ -71,6 +74,7 @@ class Point:
             float(d["t"]),
             float(d["t_sd"]),
             d.get("source", "engine"),
+            d.get("stop", "gamma_max"),
         )
 
     @property

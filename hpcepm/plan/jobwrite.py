@@ -11,9 +11,19 @@ import os
 from pathlib import Path
 
 
+def member_stop(job, dim: int, L: int, v: float) -> str:
+    """The stop rule of member (dim, L, v): its ensemble's, or for a value the job does not list (added by
+    --refine) that of the job's nearest value at the same (dim, L), else the job's default."""
+    rt = job.variant == "random_thresholds"
+    near = [(abs(float(x) - v), e.stop) for e in job.ensembles if e.dim == dim and L in e.L
+            for x in (e.M if rt else e.R)]
+    return min(near)[1] if near else job.stop
+
+
 def job_yaml(job, members: dict[tuple[int, int, float], int], header: str, out_path: Path) -> str:
     """The YAML text of `job`'s model part with these members ((dim, L, value) -> samples), grouped by
-    (dim, samples) into ensembles of explicit value lists, output relative to out_path's directory."""
+    (dim, samples, stop rule) into ensembles of explicit value lists, output relative to out_path's
+    directory; each member keeps its stop rule (member_stop)."""
     import json
 
     rt = job.variant == "random_thresholds"
@@ -35,17 +45,22 @@ def job_yaml(job, members: dict[tuple[int, int, float], int], header: str, out_p
         lines.append("avalanches: true")
     if job.max_avalanche_steps is not None:
         lines.append(f"max_avalanche_steps: {job.max_avalanche_steps}")
+    if job.precision != "float64":
+        lines.append(f"precision: {job.precision}")
+    lines.append(f"stop: {job.stop}")
     lines.append("ensembles:")
-    groups: dict[tuple[int, int, int], list[float]] = {}
+    groups: dict[tuple[int, int, int, str], list[float]] = {}
     for (dim, L, v), n in members.items():
-        groups.setdefault((dim, L, n), []).append(v)
-    for (dim, L, n), vals in sorted(groups.items()):
+        groups.setdefault((dim, L, n, member_stop(job, dim, L, float(v))), []).append(v)
+    for (dim, L, n, stop), vals in sorted(groups.items()):
         lines.append(f"  - dim: {dim}")
         lines.append(f"    L: {L}")
         if rt:
             lines.append(f"    R: {job.ensembles[0].R[0]!r}")
         lines.append(f"    {vname}: [{', '.join(repr(float(v)) for v in sorted(vals))}]")
         lines.append(f"    samples: {n}")
+        if stop != job.stop:
+            lines.append(f"    stop: {stop}")
     return "\n".join(lines) + "\n"
 
 

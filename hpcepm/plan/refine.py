@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .jobwrite import job_members
+from .jobwrite import job_members, member_stop
 from .windows import (
     BOOTSTRAP,
     LWindow,
@@ -253,7 +253,8 @@ def refine(
                 shape, gj = float(_lorentz(np.array([x]), w.x_c, w.fwhm)[0]), g_med
             else:
                 shape, gj = 0.5, g_med
-            pr = model.predict(dim, L, v if rt else x, job.gamma_max, threads, 1, job.variant)
+            pr = model.predict(dim, L, v if rt else x, job.gamma_max, threads, 1, job.variant,
+                               member_stop(job, dim, L, float(v)))
             pp.append(PointPlan(dim, L, x, v, n_old, n_old, shape, gj, pr.seconds * threads / 3600, False))
         if math.isfinite(w.x_c) and w.status in ("bracketed", "predicted"):
             _mark_peak(pp, w.x_c)
