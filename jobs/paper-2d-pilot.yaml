@@ -9,16 +9,21 @@
 #   L = 1024: 3 values around the expected peak, 4 samples (timings, a first look)
 #   2200 + 1100 + 1100 + 330 + 12 = 4742 tasks
 # Predicted cost (`--plan --slurm ntasks=33,cpus-per-task=1,time=12:00:00`, packaged calibration):
-#   6.1 core-hours (3.8 .. 10.3, 2 sigma), 12 min on 32 workers (an L = 1024 sample takes ~11 min)
+#   2.0 core-hours (1.3 .. 4.3, 2 sigma), 4 min on 32 workers (the L = 1024 samples stop once Delta n_max
+#   is final: ~76 s each); 6.1 core-hours with every sample run to gamma_max
 name: paper-2d
 variant: standard
 seed: 2204106832
 gamma_max: 2.0
 dgamma: 0.01
+stop: dn_final          # each value keeps the paper job's rule: full curves where it has its high wing
 threads: 1
 output: ../results/paper-2d.h5   # the paper job's file
 ensembles:
-  - {dim: 2, L: [64, 128], R: {start: 0.06, stop: 0.46, step: 0.04}, samples: {64: 200, 128: 100}}
-  - {dim: 2, L: 256, R: [0.09, 0.13, 0.17, 0.2, 0.22, 0.24, 0.26, 0.3, 0.34, 0.38, 0.42], samples: 100}
-  - {dim: 2, L: 512, R: [0.11, 0.15, 0.19, 0.22, 0.24, 0.26, 0.28, 0.32, 0.36, 0.4, 0.44], samples: 30}
+  - {dim: 2, L: [64, 128], R: {start: 0.06, stop: 0.26, step: 0.04}, samples: {64: 200, 128: 100}}
+  - {dim: 2, L: [64, 128], R: {start: 0.3, stop: 0.46, step: 0.04}, samples: {64: 200, 128: 100}, stop: gamma_max}
+  - {dim: 2, L: 256, R: [0.09, 0.13, 0.17, 0.2, 0.22, 0.24, 0.26], samples: 100}
+  - {dim: 2, L: 256, R: [0.3, 0.34, 0.38, 0.42], samples: 100, stop: gamma_max}
+  - {dim: 2, L: 512, R: [0.11, 0.15, 0.19, 0.22, 0.24, 0.26, 0.28], samples: 30}
+  - {dim: 2, L: 512, R: [0.32, 0.36, 0.4, 0.44], samples: 30, stop: gamma_max}
   - {dim: 2, L: 1024, R: [0.23, 0.26, 0.3], samples: 4}

@@ -7,14 +7,18 @@
 #   wings      0.10 below the core and up to ~0.44 above it, step 0.02 (the FWHM and the collapse need
 #              chi_dis below half maximum on both sides; above: the overshoot onset R_o ~ 0.36)
 # 5 L x 8 core + 61 wing values, with the samples above = 57700 tasks.
+# Stop rules (README, "Stop rules"): the core and low wing end each sample once Delta n_max is final
+# (stop: dn_final, exact); the high wing, which serves R_o and the stress-strain curves, keeps full
+# curves (stop: gamma_max).
 # Predicted cost (`hpcepm-campaign jobs/paper-2d.yaml --plan --slurm ntasks=129,cpus-per-task=1,
 # time=24:00:00`, packaged calibration; 2-sigma ranges, which a pilot's `--calibrate` narrows):
-#   L = 256: 2.1 s per sample, 17 core-hours     L = 512: 35 s, 96      L = 1024: 11 min, 1.8e3
-#   L = 2048: 4.1 h, 2.2e4 (6.7e3 .. 7.1e4)      L = 4096: 4.0 d, 2.6e5 (5.2e4 .. 1.3e6)
-#   total 2.8e5 core-hours (6.0e4 .. 1.4e6); one 128-core node: 92 d of computing, 92 requeues
-#   (raise HPCEPM_MAX_REQUEUES); 1.6 GiB per worker (202 GiB per node), result file 192 MiB, 56 GiB of
-#   checkpoints. L = 4096 is 92 % of it (one sample spans ~6 runs of 24 h): size it after the pilot,
-#   with `--refine --budget`.
+#   L = 256: 0.80 s per sample, 6.7 core-hours   L = 512: 14 s, 39      L = 1024: 4.4 min, 702
+#   L = 2048: 79 min, 7.1e3 (1.8e3 .. 5.2e4)     L = 4096: 34 h, 9.2e4 (1.4e4 .. 2.0e6)
+#   total 1.0e5 core-hours (1.6e4 .. 2.1e6); one 128-core node: 32 d of computing, 32 requeues;
+#   1.6 GiB per worker (202 GiB per node), result file 193 MiB, 56 GiB of checkpoints.
+#   Every sample run to gamma_max (before the stop rules): 2.8e5 core-hours (6.0e4 .. 1.4e6), 92 d.
+#   L = 4096 is 92 % of it, and its high wing (full curves, 100 samples x 6 R) 71 % of that: size it
+#   after the pilot, with `--refine --budget`.
 # Before submitting: run jobs/paper-2d-pilot.yaml, then --plan --calibrate and --refine on its result
 # (README, "Planning a campaign"). Seeds are keyed by the R value: R values or samples added later (by
 # --refine) extend the same result file, and the pilot's rows are the first samples of these tasks.
@@ -23,6 +27,7 @@ variant: standard
 seed: 2204106832
 gamma_max: 2.0          # past the yield (gamma ~ 0.5-1.1) into the steady state; cannot be raised later
 dgamma: 0.01            # 201 grid strains (Delta n_max, Delta sigma_max are exact, not on the grid)
+stop: dn_final          # core and low wing: end each sample once Delta n_max is final (README, "Stop rules")
 threads: 1              # cores per worker, in every step; not part of the model (every count gives the
                         # same bits; HPCEPM_THREADS, set by the SLURM scripts from --cpus-per-task,
                         # overrides it). One thread per worker gets the most samples per core-hour (2D
@@ -33,20 +38,20 @@ ensembles:
   # L = 256: paper R_c = 0.221
   - {dim: 2, L: 256, R: {start: 0.19, stop: 0.26, step: 0.01}, samples: 2000}   # core
   - {dim: 2, L: 256, R: {start: 0.09, stop: 0.17, step: 0.02}, samples: 1000}   # low wing
-  - {dim: 2, L: 256, R: {start: 0.28, stop: 0.44, step: 0.02}, samples: 1000}   # high wing, R_o
+  - {dim: 2, L: 256, R: {start: 0.28, stop: 0.44, step: 0.02}, samples: 1000, stop: gamma_max}   # high wing, R_o: full curves
   # L = 512: paper R_c = 0.244
   - {dim: 2, L: 512, R: {start: 0.21, stop: 0.28, step: 0.01}, samples: 600}   # core
   - {dim: 2, L: 512, R: {start: 0.11, stop: 0.19, step: 0.02}, samples: 400}   # low wing
-  - {dim: 2, L: 512, R: {start: 0.3, stop: 0.44, step: 0.02}, samples: 400}   # high wing, R_o
+  - {dim: 2, L: 512, R: {start: 0.3, stop: 0.44, step: 0.02}, samples: 400, stop: gamma_max}   # high wing, R_o: full curves
   # L = 1024: paper R_c = 0.262
   - {dim: 2, L: 1024, R: {start: 0.23, stop: 0.3, step: 0.01}, samples: 600}   # core
   - {dim: 2, L: 1024, R: {start: 0.13, stop: 0.21, step: 0.02}, samples: 400}   # low wing
-  - {dim: 2, L: 1024, R: {start: 0.32, stop: 0.44, step: 0.02}, samples: 400}   # high wing, R_o
+  - {dim: 2, L: 1024, R: {start: 0.32, stop: 0.44, step: 0.02}, samples: 400, stop: gamma_max}   # high wing, R_o: full curves
   # L = 2048: paper R_c = 0.278
   - {dim: 2, L: 2048, R: {start: 0.24, stop: 0.31, step: 0.01}, samples: 400}   # core
   - {dim: 2, L: 2048, R: {start: 0.14, stop: 0.22, step: 0.02}, samples: 200}   # low wing
-  - {dim: 2, L: 2048, R: {start: 0.33, stop: 0.43, step: 0.02}, samples: 200}   # high wing, R_o
+  - {dim: 2, L: 2048, R: {start: 0.33, stop: 0.43, step: 0.02}, samples: 200, stop: gamma_max}   # high wing, R_o: full curves
   # L = 4096: paper R_c = 0.291
   - {dim: 2, L: 4096, R: {start: 0.26, stop: 0.33, step: 0.01}, samples: 200}   # core
   - {dim: 2, L: 4096, R: {start: 0.16, stop: 0.24, step: 0.02}, samples: 100}   # low wing
-  - {dim: 2, L: 4096, R: {start: 0.35, stop: 0.45, step: 0.02}, samples: 100}   # high wing, R_o
+  - {dim: 2, L: 4096, R: {start: 0.35, stop: 0.45, step: 0.02}, samples: 100, stop: gamma_max}   # high wing, R_o: full curves

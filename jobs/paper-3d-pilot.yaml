@@ -9,16 +9,22 @@
 #   L = 80: 3 values around the expected peak, 4 samples (timings, a first look)
 #   1800 + 900 + 540 + 600 + 200 + 12 = 4052 tasks
 # Predicted cost (`--plan --slurm ntasks=33,cpus-per-task=1,time=12:00:00`, packaged calibration):
-#   9.3 core-hours (5.1 .. 17.4, 2 sigma), 17 min on 32 workers
+#   3.7 core-hours (2.0 .. 7.1, 2 sigma), 7 min on 32 workers; 9.3 core-hours with every sample run to
+#   gamma_max
 name: paper-3d
 variant: standard
 seed: 2204106833
 gamma_max: 2.0
 dgamma: 0.01
+stop: dn_final          # each value keeps the paper job's rule: full curves where it has its high wing
 threads: 1
 output: ../results/paper-3d.h5   # the paper job's file
 ensembles:
-  - {dim: 3, L: [16, 24, 32], R: {start: 0.18, stop: 0.5, step: 0.04}, samples: {16: 200, 24: 100, 32: 60}}
-  - {dim: 3, L: 48, R: [0.17, 0.21, 0.25, 0.28, 0.3, 0.32, 0.34, 0.37, 0.41, 0.45], samples: 60}
-  - {dim: 3, L: 64, R: [0.19, 0.23, 0.27, 0.3, 0.32, 0.34, 0.36, 0.39, 0.43, 0.47], samples: 20}
+  - {dim: 3, L: [16, 24, 32], R: {start: 0.18, stop: 0.34, step: 0.04}, samples: {16: 200, 24: 100, 32: 60}}
+  - {dim: 3, L: [16, 24, 32], R: {start: 0.38, stop: 0.5, step: 0.04}, samples: {16: 200, 24: 100, 32: 60},
+     stop: gamma_max}
+  - {dim: 3, L: 48, R: [0.17, 0.21, 0.25, 0.28, 0.3, 0.32, 0.34], samples: 60}
+  - {dim: 3, L: 48, R: [0.37, 0.41, 0.45], samples: 60, stop: gamma_max}
+  - {dim: 3, L: 64, R: [0.19, 0.23, 0.27, 0.3, 0.32, 0.34, 0.36], samples: 20}
+  - {dim: 3, L: 64, R: [0.39, 0.43, 0.47], samples: 20, stop: gamma_max}
   - {dim: 3, L: 80, R: [0.3, 0.33, 0.36], samples: 4}

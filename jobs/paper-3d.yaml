@@ -9,12 +9,16 @@
 #   core       R_c - 0.02 ... R_c + 0.08, step 0.01 (11 values)
 #   wings      0.10 on each side of the core, step 0.02 (10 values: the FWHM and the collapse)
 # 6 L x 21 values, with the samples above = 93700 tasks.
+# Stop rules (README, "Stop rules"): the core and low wing end each sample once Delta n_max is final
+# (stop: dn_final, exact); the high wing, which serves R_o and the stress-strain curves, keeps full
+# curves (stop: gamma_max).
 # Predicted cost (`hpcepm-campaign jobs/paper-3d.yaml --plan --slurm ntasks=129,cpus-per-task=1,
 # time=24:00:00`, packaged calibration; 2-sigma ranges, which a pilot's `--calibrate` narrows):
-#   L = 48: 20 s per sample, 166 core-hours      L = 64: 83 s, 437       L = 80: 5.4 min, 1.7e3
-#   L = 104: 23 min, 5.8e3                       L = 128: 88 min, 1.1e4  L = 164: 13 h, 4.3e4 (6.9e3 .. 2.7e5)
-#   total 6.2e4 core-hours (1.3e4 .. 3.3e5); one 128-core node: 20 d of computing, 20 requeues;
-#   0.6 GiB per worker (73 GiB per node), result file 317 MiB, 15 GiB of checkpoints.
+#   L = 48: 5.3 s per sample, 44 core-hours      L = 64: 29 s, 152       L = 80: 110 s, 582
+#   L = 104: 6.7 min, 1.7e3                      L = 128: 27 min, 3.3e3  L = 164: 4.0 h, 1.3e4 (2.1e3 .. 7.7e4)
+#   total 1.8e4 core-hours (3.7e3 .. 1.0e5); one 128-core node: 6 d of computing, 6 requeues;
+#   0.6 GiB per worker (73 GiB per node), result file 318 MiB, 15 GiB of checkpoints.
+#   Every sample run to gamma_max (before the stop rules): 6.2e4 core-hours (1.3e4 .. 3.3e5), 20 d.
 # Before submitting: run jobs/paper-3d-pilot.yaml, then --plan --calibrate and --refine on its result
 # (README, "Planning a campaign"). Seeds are keyed by the R value: R values or samples added later (by
 # --refine) extend the same result file, and the pilot's rows are the first samples of these tasks.
@@ -23,30 +27,31 @@ variant: standard
 seed: 2204106833
 gamma_max: 2.0          # past the yield (gamma ~ 0.5-1.1) into the steady state; cannot be raised later
 dgamma: 0.01            # 201 grid strains (Delta n_max, Delta sigma_max are exact, not on the grid)
+stop: dn_final          # core and low wing: end each sample once Delta n_max is final (README, "Stop rules")
 threads: 1              # cores per worker, not part of the model (see jobs/paper-2d.yaml)
 output: ../results/paper-3d.h5   # relative to this file's directory: <repo>/results/paper-3d.h5
 ensembles:
   # L = 48: paper R_c ~ 0.270 (this engine: 0.32)
   - {dim: 3, L: 48, R: {start: 0.25, stop: 0.35, step: 0.01}, samples: 2000}   # core
   - {dim: 3, L: 48, R: {start: 0.15, stop: 0.23, step: 0.02}, samples: 800}   # low wing
-  - {dim: 3, L: 48, R: {start: 0.37, stop: 0.45, step: 0.02}, samples: 800}   # high wing
+  - {dim: 3, L: 48, R: {start: 0.37, stop: 0.45, step: 0.02}, samples: 800, stop: gamma_max}   # high wing, R_o: full curves
   # L = 64: paper R_c ~ 0.293
   - {dim: 3, L: 64, R: {start: 0.27, stop: 0.37, step: 0.01}, samples: 1000}   # core
   - {dim: 3, L: 64, R: {start: 0.17, stop: 0.25, step: 0.02}, samples: 800}   # low wing
-  - {dim: 3, L: 64, R: {start: 0.39, stop: 0.47, step: 0.02}, samples: 800}   # high wing
+  - {dim: 3, L: 64, R: {start: 0.39, stop: 0.47, step: 0.02}, samples: 800, stop: gamma_max}   # high wing, R_o: full curves
   # L = 80: paper R_c ~ 0.312
   - {dim: 3, L: 80, R: {start: 0.29, stop: 0.39, step: 0.01}, samples: 1000}   # core
   - {dim: 3, L: 80, R: {start: 0.19, stop: 0.27, step: 0.02}, samples: 800}   # low wing
-  - {dim: 3, L: 80, R: {start: 0.41, stop: 0.49, step: 0.02}, samples: 800}   # high wing
+  - {dim: 3, L: 80, R: {start: 0.41, stop: 0.49, step: 0.02}, samples: 800, stop: gamma_max}   # high wing, R_o: full curves
   # L = 104: paper R_c ~ 0.333
   - {dim: 3, L: 104, R: {start: 0.31, stop: 0.41, step: 0.01}, samples: 1000}   # core
   - {dim: 3, L: 104, R: {start: 0.21, stop: 0.29, step: 0.02}, samples: 400}   # low wing
-  - {dim: 3, L: 104, R: {start: 0.43, stop: 0.51, step: 0.02}, samples: 400}   # high wing
+  - {dim: 3, L: 104, R: {start: 0.43, stop: 0.51, step: 0.02}, samples: 400, stop: gamma_max}   # high wing, R_o: full curves
   # L = 128: paper R_c ~ 0.350
   - {dim: 3, L: 128, R: {start: 0.33, stop: 0.43, step: 0.01}, samples: 500}   # core
   - {dim: 3, L: 128, R: {start: 0.23, stop: 0.31, step: 0.02}, samples: 200}   # low wing
-  - {dim: 3, L: 128, R: {start: 0.45, stop: 0.53, step: 0.02}, samples: 200}   # high wing
+  - {dim: 3, L: 128, R: {start: 0.45, stop: 0.53, step: 0.02}, samples: 200, stop: gamma_max}   # high wing, R_o: full curves
   # L = 164: paper R_c ~ 0.370
   - {dim: 3, L: 164, R: {start: 0.35, stop: 0.45, step: 0.01}, samples: 200}   # core
   - {dim: 3, L: 164, R: {start: 0.25, stop: 0.33, step: 0.02}, samples: 100}   # low wing
-  - {dim: 3, L: 164, R: {start: 0.47, stop: 0.55, step: 0.02}, samples: 100}   # high wing
+  - {dim: 3, L: 164, R: {start: 0.47, stop: 0.55, step: 0.02}, samples: 100, stop: gamma_max}   # high wing, R_o: full curves
