@@ -1,0 +1,167 @@
+"""Plant realistic bugs one at a time in a scratch copy of the tree and report which ones the tests catch.
+
+    .venv/bin/python scripts/mutants.py [--only NAME ...] [--list] [--keep]
+
+Each mutant is (name, file, the exact text to replace, its replacement, the tests to run). The copy is the
+working tree without .git, .venv and results; its tests import the copy's hpcepm (the script runs pytest
+from the copy, which comes first on sys.path, and the campaign tests put it on PYTHONPATH). A mutant is
+"caught" when its tests fail, "SURVIVED" when they pass (a hole in the suite), "stale" when its text is no
+longer in the file (update the list). Grow the list with every issue: a new convention, a new test.
+Exit code: the number of survivors (stale mutants count too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+T = "tests/test_stops.py"
+
+# name, file, old, new, tests (pytest node ids or -k expressions after "-k ")
+MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
+    (
+        "stop rule strict",
+        "hpcepm/model/stops.py",
+        "jmax >= per_line - nmax",
+        "jmax > per_line - nmax",
+        [f"{T}::test_dn_final_rule"],
+    ),
+    (
+        "stop before the grid is recorded",
+        "hpcepm/model/engine.py",
+        "                i, x = self._next_trigger()\n                g_next = self._gload + x\n"
+        "                rec.record_before(g_next, self.s)\n",
+        "                i, x = self._next_trigger()\n                g_next = self._gload + x\n"
+        "                if self._early and stops.answer_final(rec.jmax, rec.nmax, rec.per_line):\n"
+        "                    g_next = min(g_next, self._gload)\n"
+        "                rec.record_before(g_next, self.s)\n",
+        [f"{T}::test_curves", f"{T}::test_stop_exactly_on_a_grid_point"],
+    ),
+    (
+        "gamma_stop is the next trigger",
+        "hpcepm/model/engine.py",
+        "                    self._gamma_stop = self._gload\n",
+        "                    self._gamma_stop = g_next\n",
+        [f"{T}::test_gamma_stop"],
+    ),
+    (
+        "mean curve over the samples left",
+        "hpcepm/analysis/stats.py",
+        "    m[cnt < curves.shape[0]] = np.nan\n",
+        "",
+        [f"{T}::test_analysis_of_stopped_points"],
+    ),
+    (
+        "overshoot of stopped points",
+        "hpcepm/analysis/pipeline.py",
+        "unavailable_overshoot(STOPPED_REASON) if p.stopped",
+        "unavailable_overshoot(STOPPED_REASON) if False",
+        [f"{T}::test_analysis_of_stopped_points"],
+    ),
+    (
+        "planner ignores the rule",
+        "hpcepm/plan/planner.py",
+        "job.variant, rules[(dim, L, x)])",
+        "job.variant)",
+        [f"{T}::test_planner_predicts_the_stopped_cost"],
+    ),
+    (
+        "no stopped cap by the full run",
+        "hpcepm/plan/costmodel.py",
+        "out[c] = (m, se) if m <= full[c][0] else full[c]",
+        "out[c] = (m, se)",
+        [f"{T}::test_planner_predicts_the_stopped_cost"],
+    ),
+    (
+        "reopen ignores the rule",
+        "hpcepm/results/schema.py",
+        "        _check_stop_rules(f, path, keys, tasks)\n",
+        "",
+        [f"{T}::test_changed_rule_of_done_rows_is_refused_untouched"],
+    ),
+    (
+        "ensemble stop ignored",
+        "hpcepm/job/jobfile.py",
+        "p = job.params(e.dim, L, v, R=e.R[0], stop=e.stop)",
+        "p = job.params(e.dim, L, v, R=e.R[0])",
+        [f"{T}::test_job_stop_key"],
+    ),
+    (
+        "refine drops the rule",
+        "hpcepm/plan/jobwrite.py",
+        "        if stop != job.stop:\n",
+        "        if False:\n",
+        [f"{T}::test_refine_writes_each_points_rule"],
+    ),
+    (
+        "pilot rows lose their rule",
+        "hpcepm/plan/calibrate.py",
+        "                stop=stop,\n            )",
+        "            )",
+        [f"{T}::test_calibrate_from_a_pilot_keeps_the_rule"],
+    ),
+    (
+        "--status counts no stopped rows",
+        "hpcepm/results/summary.py",
+        'c["stopped"] += int(e and int(s) == DONE)',
+        'c["stopped"] += 0',
+        [f"{T}::test_campaign_stopped_and_full_rows"],
+    ),
+    (
+        "stopped checkpoint forgets gamma_stop",
+        "hpcepm/model/engine.py",
+        '            "gamma_stop": np.array(self._gamma_stop),\n',
+        "",
+        [f"{T}::test_checkpoint_before_the_stop_resumes_bitwise"],
+    ),
+]
+
+
+def copy_tree(dst: Path) -> None:
+    ignore = shutil.ignore_patterns(".git", ".venv", "results", "report", "__pycache__", "*.egg-info")
+    shutil.copytree(REPO, dst, ignore=ignore, dirs_exist_ok=True)
+
+
+def run_one(m: tuple[str, str, str, str, list[str]], work: Path) -> str:
+    name, rel, old, new, tests = m
+    src = (REPO / rel).read_text()
+    if src.count(old) != 1:
+        return "stale"
+    copy_tree(work)
+    (work / rel).write_text(src.replace(old, new))
+    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests]
+    r = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+    if r.returncode in (4, 5):
+        return f"broken ({r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.returncode})"
+    return "caught" if r.returncode != 0 else "SURVIVED"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="*", default=None, help="mutant names to run (default all)")
+    ap.add_argument("--list", action="store_true")
+    a = ap.parse_args(argv)
+    chosen = [m for m in MUTANTS if a.only is None or m[0] in a.only]
+    if a.list:
+        for m in chosen:
+            print(f"{m[0]}: {m[1]} -> {' '.join(m[4])}")
+        return 0
+    bad = 0
+    for m in chosen:
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory(prefix="hpcepm-mutant-") as tmp:
+            verdict = run_one(m, Path(tmp))
+        bad += verdict != "caught"
+        print(f"{verdict:>9}  {m[0]}  ({m[1]}; {time.perf_counter() - t0:.0f} s)", flush=True)
+    print(f"{len(chosen) - bad} of {len(chosen)} caught")
+    return bad
+
+
+if __name__ == "__main__":
+    sys.exit(main())
