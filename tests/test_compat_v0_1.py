@@ -137,7 +137,7 @@ def test_status_and_analyze_read_0_1_files(tmp_path, capsys):
 
     assert _campaign("--status", str(DATA / "smoke_partial.h5")) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[-2].split() == ["all", "12", "5", "7", "0", "0", "0"]
+    assert lines[-2].split() == ["all", "12", "5", "0", "7", "0", "0", "0"]  # 0.1 files: no stopped row
     out = tmp_path / "report"
     assert analyze([str(DATA / "smoke.h5"), "--out", str(out), "--bootstrap", "20", "--no-figures"]) == 0
     s = json.loads((out / "summary.json").read_text())

@@ -441,8 +441,15 @@ def test_calibrate_here_small(tmp_path):
     m = CostModel.load(path)
     assert m.meta["baseline_rss"] > 50 * 2**20 and m.slowdown["procs"] >= 1
     pr = m.predict(2, 64, 0.4, 2.0)
-    meas = np.mean([p.t for p in m.points if p.L == 64 and p.dim == 2 and p.gamma == 2.0])
+    meas = np.mean([p.t for p in m.points if p.L == 64 and p.dim == 2 and p.gamma == 2.0
+                    and p.stop == "gamma_max"])
     assert abs(pr.seconds / meas - 1) < 0.5
+    # the stopped runs are calibrated too, and priced from their own points
+    stopped = [p for p in m.points if p.L == 64 and p.dim == 2 and p.stop == "dn_final"]
+    assert len(stopped) == 3 and "2/dn_final" in m.machine
+    ps = m.predict(2, 64, 0.2, 2.0, stop="dn_final")
+    meas_s = np.mean([p.t for p in stopped if p.x == 0.2])
+    assert ps.seconds < pr.seconds and abs(ps.seconds / meas_s - 1) < 1.0
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -268,9 +268,9 @@ def test_summary_counts(tmp_path):
     st.save_checkpoint(path, tasks[rows12[1]].key, {"x": np.zeros(1)}, info.model_hash)
     sm = st.summary(path)
     assert sm.rows[(2, 8)] == {"total": 4, "done": 1, "pending": 3, "failed": 0, "checkpointed": 0,
-                               "ckpt_files": 0}
+                               "stopped": 0, "ckpt_files": 0}
     assert sm.rows[(2, 12)] == {"total": 4, "done": 1, "pending": 1, "failed": 1, "checkpointed": 1,
-                                "ckpt_files": 1}
+                                "stopped": 0, "ckpt_files": 1}
     assert sm.hosts == ["n1", "n2"] and sm.total["done"] == 2
     text = st.format_summary(sm)
     lines = text.splitlines()
