@@ -540,17 +540,28 @@ def test_stopped_task_interrupted_before_its_stop_resumes_bitwise(tmp_path, how)
     proc = mh.start_campaign(2, str(run_dir / "job.yaml"), "--checkpoint-every", "0.05",
                              log=tmp_path / "1.log")
     t0 = time.monotonic()
-    while not list(ckpt.glob("*.npz")):
+    saved = None
+    while saved is None:  # a checkpoint seen with the ranks frozen (SIGSTOP): no race with its task's end
         assert proc.poll() is None, (tmp_path / "1.log").read_text()
         assert time.monotonic() - t0 < 120
+        if list(ckpt.glob("*.npz")):
+            ranks = mh.rank_pids(proc)
+            for pid in ranks:
+                os.kill(pid, signal.SIGSTOP)
+            found = list(ckpt.glob("*.npz"))
+            if found:
+                saved = dict(np.load(found[0]))
+                break
+            for pid in ranks:
+                os.kill(pid, signal.SIGCONT)
         time.sleep(0.01)
     if how == "kill9":
         mh.kill_all(proc)
     else:
-        for pid in mh.rank_pids(proc):
+        for pid in ranks:
             os.kill(pid, signal.SIGTERM)
+            os.kill(pid, signal.SIGCONT)
     mh.wait_gone(proc, 60)
-    saved = np.load(next(ckpt.glob("*.npz")))
     r = mh.run_campaign(None, str(run_dir / "job.yaml"), timeout=300)
     assert r.returncode == 0 and "from its checkpoint at gamma=" in r.stderr, r.stderr
     a, b = _rows(ref_dir / "out.h5"), _rows(run_dir / "out.h5")
