@@ -28,8 +28,8 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
     (
         "stop rule strict",
         "hpcepm/model/stops.py",
-        "jmax >= per_line - nmax",
-        "jmax > per_line - nmax",
+        "return jmax >= 0 and jmax >= per_line - nmax",
+        "return jmax >= 0 and jmax > per_line - nmax",
         [f"{T}::test_dn_final_rule"],
     ),
     (

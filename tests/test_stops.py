@@ -382,6 +382,8 @@ def test_analysis_of_stopped_points(tmp_path):
             assert np.isfinite(p.mean_sigma).all()
     assert any("stopped once Delta n_max was final" in n for n in a.notes)
     assert all(r["dsig_max_stopped"] for r in L_rows(a))
+    # R_o's reasons say that the points with stopped samples were not judged
+    assert all("with stopped samples have no overshoot" in r["x_o_reason"] for r in L_rows(a))
 
 
 # ------------------------------------------------------------------------------------------ the planner

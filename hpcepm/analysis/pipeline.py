@@ -117,6 +117,12 @@ def _per_L(c: Campaign, points: list[Point], opt: Options) -> LResult:
         for p, _ in judged]
     crossing = onset_crossing(np.array([p.x for p, _ in judged]), np.array([o.size for _, o in judged]),
                               np.stack(reps, axis=1) if reps else np.zeros((0, 0)))
+    n_stopped = sum(p.stopped for p in points)
+    if n_stopped:  # the scanned range of the overshoot is that of the full-curve points only: say so
+        where = (f" (judged on the {len(judged)} point(s) with full curves; {n_stopped} with stopped samples "
+                 "have no overshoot)")
+        crossing.reason += where if crossing.reason else ""
+        onset.reason += where if onset.reason else ""
     pc = peak_cost(c, points, opt.target_error, opt.target_rc_error, min(opt.bootstrap, COST_BOOT_MAX),
                    opt.seed)
     return LResult(p0.dim, p0.L, p0.N, points, peaks, ovs, onset, crossing, pc)

@@ -534,5 +534,6 @@ def scale_machine(m: MachineFit, pts: list[Point], units_of, counts_of) -> Machi
     files, whose machine may be another, or stopped runs. Only the two largest L of the points count. The
     residual scatter replaces rel_rms where it is larger."""
     mu, rms = machine_factor(pts, lambda p: m, units_of, counts_of)
-    kind = "result-file point(s)" if not pts[0].source.startswith(ENGINE) else f"{pts[0].stop} engine point(s)"
+    engine = pts[0].source.startswith(ENGINE)
+    kind = f"{pts[0].stop} engine point(s)" if engine else "result-file point(s)"
     return _rescaled(m, mu, rms, pts, f"x{math.exp(mu):.3g} fitted to {len(pts)} {kind}")
