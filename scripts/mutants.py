@@ -123,9 +123,25 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
 ]
 
 
+TOP_IGNORED = {".git", ".venv", "results", "report", "build"}  # at the top of the tree only
+
+
+def _ignore(folder: str, names: list[str]) -> set[str]:
+    top = Path(folder).resolve() == REPO
+    return {n for n in names if (top and n in TOP_IGNORED) or n == "__pycache__" or n.endswith(".egg-info")}
+
+
 def copy_tree(dst: Path) -> None:
-    ignore = shutil.ignore_patterns(".git", ".venv", "results", "report", "__pycache__", "*.egg-info")
-    shutil.copytree(REPO, dst, ignore=ignore, dirs_exist_ok=True)
+    shutil.copytree(REPO, dst, ignore=_ignore, dirs_exist_ok=True)
+
+
+def control(tests: list[str]) -> tuple[bool, str]:
+    """The unmutated copy must pass every test the mutants use, or a verdict would mean nothing."""
+    with tempfile.TemporaryDirectory(prefix="hpcepm-mutant-control-") as tmp:
+        copy_tree(Path(tmp))
+        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *tests]
+        r = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True)
+    return r.returncode == 0, r.stdout[-2000:]
 
 
 def run_one(m: tuple[str, str, str, str, list[str]], work: Path) -> str:
@@ -152,6 +168,12 @@ def main(argv: list[str] | None = None) -> int:
         for m in chosen:
             print(f"{m[0]}: {m[1]} -> {' '.join(m[4])}")
         return 0
+    tests = sorted({t for m in chosen for t in m[4]})
+    ok, out = control(tests)
+    if not ok:
+        print(f"the unmutated copy fails its tests, no verdict possible:\n{out}")
+        return len(chosen)
+    print(f"control: the unmutated copy passes the {len(tests)} test(s) the mutants use", flush=True)
     bad = 0
     for m in chosen:
         t0 = time.perf_counter()

@@ -403,6 +403,10 @@ def test_planner_predicts_the_stopped_cost():
         assert stop.seconds < full.seconds / 2, (dim, L, R)
         for c, v in stop.counts.items():
             assert v <= full.counts[c] * (1 + 1e-12)
+    # where the stopped fit's extrapolation would exceed the full run's counts (2D L = 4096 on the ductile
+    # side: its N slope is above 1), the full run's counts are used
+    for c, v in model.predict_counts("standard", 2, 4096, 0.45, 2.0, "dn_final")[0].items():
+        assert v[0] <= model.predict_counts("standard", 2, 4096, 0.45, 2.0)[0][c][0] * (1 + 1e-12), c
     for R in (0.1, 0.4, 0.7, 0.9):  # capped by the full run wherever the stopped fit would exceed it
         assert (
             model.predict(2, 512, R, 2.0, stop="dn_final").seconds
