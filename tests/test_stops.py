@@ -172,6 +172,11 @@ def test_checkpoint_before_the_stop_resumes_bitwise():
         for name in ("dn_max", "gamma_at_dn_max", "dsig_max", "gamma_at_dsig_max", "gamma_stop"):
             assert getattr(r, name) == getattr(ref, name), name
         assert np.array_equal(r.sigma, ref.sigma, equal_nan=True) and r.counters == ref.counters
+    # a state saved once the sample has stopped restores its result, gamma_stop included
+    sim = Simulation(p, np.random.SeedSequence(11))
+    sim.advance()
+    again = Simulation.from_state(p, sim.save_state())
+    assert again.done and again.result().gamma_stop == ref.gamma_stop and again.result().dn_max == ref.dn_max
 
 
 def test_a_state_of_another_rule_is_refused():
