@@ -137,11 +137,11 @@ def main(argv: list[str] | None = None) -> int:
                 run_job(job, a.np)
                 files[stop] = rows(d / "out.h5")
             full, stopped = files["gamma_max"], files["dn_final"]
-            same = sum(
-                full[k]["dn_max"].tobytes() == stopped[k]["dn_max"].tobytes()
-                and full[k]["gamma_at_dn_max"].tobytes() == stopped[k]["gamma_at_dn_max"].tobytes()
-                for k in full
-            )
+            def identical(k: str, full=full, stopped=stopped) -> bool:
+                cols = ("dn_max", "gamma_at_dn_max")
+                return all(full[k][c].tobytes() == stopped[k][c].tobytes() for c in cols)
+
+            same = sum(identical(k) for k in full)
             # the planner as a user runs it: the full job's file as the pilot (--calibrate), which fits
             # this machine's speed, then the stop job's cost from the calibrated stopped-run counts
             from hpcepm.plan.calibrate import load_model
@@ -157,11 +157,7 @@ def main(argv: list[str] | None = None) -> int:
                 ts = float(np.mean([stopped[k]["cpu_s"] for k in keys]))
                 ps = float(np.mean([pred[float(full[k]["R"])] for k in keys]))
                 gs = float(np.mean([stopped[k]["gamma_stop"] for k in keys]))
-                ident = sum(
-                    full[k]["dn_max"].tobytes() == stopped[k]["dn_max"].tobytes()
-                    and full[k]["gamma_at_dn_max"].tobytes() == stopped[k]["gamma_at_dn_max"].tobytes()
-                    for k in keys
-                )
+                ident = sum(identical(k) for k in keys)
                 row = {
                     "set": name,
                     "window": window,

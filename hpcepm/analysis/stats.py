@@ -143,10 +143,7 @@ def stopped_rows(c: Campaign) -> np.ndarray:
     """Per task: whether it ran with a stop rule without full curves (obs/stop; a file without the column
     ran every sample to gamma_max)."""
     codes = c.columns.get("stop")
-    if codes is None:
-        return np.zeros(c.dim.shape, dtype=bool)
-    full = {r.code for r in stops.DECLARED if r.full_curves} | {stops.LEGACY_CODE}
-    return ~np.isin(np.asarray(codes, dtype=np.int64), list(full))
+    return np.zeros(c.dim.shape, dtype=bool) if codes is None else stops.ended_early(codes)
 
 
 def point_table(c: Campaign, bootstrap: int = 1000, seed: int = 0) -> list[Point]:

@@ -43,10 +43,11 @@ class Ensemble:
 
 
 def parse_stop(path: str, value: Any) -> str:
-    """A `stop` value: a declared rule name (JobError with the choices and the closest one otherwise)."""
-    if stops.find(value) is None:
-        raise JobError(path, f"must be one of {', '.join(stops.names())}, got {value!r}{stops.hint(value)}")
-    return value
+    """A `stop` value: a declared rule name (JobError with stops.get's choices and closest one otherwise)."""
+    try:
+        return stops.get(value).name
+    except ValueError as err:  # "stop must be one of ...": the key path replaces the word
+        raise JobError(path, str(err).removeprefix("stop ")) from None
 
 
 def parse_ensemble(path: str, e: Any, variant: str, stop: str = stops.DEFAULT) -> Ensemble:

@@ -40,7 +40,8 @@ Conventions (each pinned by a test of the same name in tests/test_job.py):
                                   with another rule is refused (hpcepm.results.schema.inspect), and a
                                   point not run yet may change its rule. A stopped sample cannot be
                                   extended to full curves later (its state past gamma_stop was never
-                                  computed): give the full-curve ensembles their own R values or file
+                                  computed): give the full-curve ensembles their own R values, or
+                                  their own output file
 
 Why gamma_max is job-wide only: a per-ensemble gamma_max would change existing tasks' results without
 changing the model hash (which must not depend on the task list), so a resumed file could mix rows run to

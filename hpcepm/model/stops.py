@@ -34,6 +34,8 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class StopRule:
@@ -97,6 +99,13 @@ def by_code(code: int) -> StopRule:
     raise ValueError(f"stop code {code} is not declared (known: {', '.join(str(r.code) for r in DECLARED)})")
 
 
+def ended_early(codes: np.ndarray) -> np.ndarray:
+    """Per stored code (obs/stop): whether that row ran with a rule without full curves (LEGACY_CODE, a file
+    written before the column, ran to gamma_max)."""
+    full = [r.code for r in DECLARED if r.full_curves] + [LEGACY_CODE]
+    return ~np.isin(np.asarray(codes, dtype=np.int64), full)
+
+
 def answer_final(jmax: int, nmax: int, per_line: int) -> bool:
     """The dn_final rule in integers: jmax >= per_line - nmax (module docstring); jmax < 0: no step yet."""
     return jmax >= 0 and jmax >= per_line - nmax
@@ -113,5 +122,6 @@ __all__ = [
     "get",
     "hint",
     "by_code",
+    "ended_early",
     "answer_final",
 ]

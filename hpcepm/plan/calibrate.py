@@ -97,6 +97,7 @@ def points_from_results(path: str) -> list[Point]:
     """One Point per (dim, L, R/M, threads, stop rule) of the done rows of a result file (module docstring;
     a file written before obs/stop ran every sample to gamma_max)."""
     from ..analysis.reader import ResultFileError, _open
+    from ..results.schema import stop_codes
 
     try:
         f = _open(path)
@@ -120,7 +121,7 @@ def points_from_results(path: str) -> list[Point]:
         variant = f.attrs.get("variant", "standard")
         variant = variant.decode() if isinstance(variant, bytes) else str(variant)
         gamma = float(f.attrs.get("gamma_max", np.asarray(f["grid/gamma"][-1])))
-        codes = np.asarray(f["obs/stop"][...]) if "obs/stop" in f else np.full(st.shape, stops.LEGACY_CODE)
+        codes = stop_codes(f)
     rule = [stops.by_code(c).name for c in codes]
     # done rows with a time and real counters (a row without events cannot be an engine run)
     done = np.flatnonzero((st == 1) & np.isfinite(cols["cpu_s"]) & (cols["cpu_s"] > 0) & (cols["events"] > 0))
@@ -212,7 +213,7 @@ def profile_run(
 ) -> list[dict[str, Any]]:
     """One engine sample advanced through `gammas`: cumulative counters, events of sparse steps
     (SparseEventProbe) and CPU/wall seconds at each. With stop dn_final the sample may end before a strain
-    of `gammas`: the later records repeat its final counts (and its gamma_stop is recorded)."""
+    of `gammas`: the later records repeat its final counts."""
     from ..model.engine import Simulation
     from ..model.sample import DEFAULT_R_RANDOM_THRESHOLDS, SampleParams
 
@@ -244,7 +245,6 @@ def profile_run(
                     "cpu": cpu,
                     "wall": wall,
                     "sparse_events": probe.events,
-                    "gamma_stop": sim.gamma if sim.done else g,
                     **{c: int(sim.rec.counters[c]) for c in FILE_COUNTS},
                 }
             )

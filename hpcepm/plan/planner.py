@@ -108,21 +108,16 @@ def _points(job) -> dict[tuple[int, int, float], int]:
     return out
 
 
-def _stops(job) -> dict[tuple[int, int, float], str]:
-    """(dim, L, x) -> the stop rule of its ensemble (a job lists each point once)."""
-    rt = job.variant == "random_thresholds"
-    return {(e.dim, L, float(v)): e.stop for e in job.ensembles for L in e.L for v in (e.M if rt else e.R)}
-
 
 def plan_job(
     job, model: CostModel, model_source: str, slurm: SlurmShape | None = None, baseline: int | None = None
 ) -> Plan:
     """The plan of the module docstring."""
     from .calibrate import baseline_of
+    from .jobwrite import member_stop
 
     base = baseline if baseline is not None else baseline_of(model)
     pts = _points(job)
-    rules = _stops(job)
     busy = slurm.busy_cores() if slurm else 1
     threads = int(job.threads)
     mem_kw = dict(
@@ -139,7 +134,8 @@ def plan_job(
         n_tot, s_tot, sig_tot, lo_tot, hi_tot, s_max, cvs, rnotes = 0, 0.0, 0.0, 0.0, 0.0, 0.0, [], []
         for x in xs:
             n = pts[(dim, L, x)]
-            pr = model.predict(dim, L, x, job.gamma_max, threads, busy, job.variant, rules[(dim, L, x)])
+            rule = member_stop(job, dim, L, x)
+            pr = model.predict(dim, L, x, job.gamma_max, threads, busy, job.variant, rule)
             n_tot += n
             s_tot += n * pr.seconds
             sig_tot += n * pr.sigma

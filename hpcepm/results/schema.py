@@ -332,8 +332,17 @@ __all__ = [
     "output_columns", "columns", "run_columns", "key_str", "no_m", "file_keys", "task_values", "grid_of",
     "snapshot_grid", "job_threads", "root_attrs", "open_ro", "open_problem", "attr_value", "attr_str",
     "format_problem",
-    "check_format", "check_compatible", "inspect",
+    "check_format", "check_compatible", "inspect", "stop_codes",
 ]
+
+
+def stop_codes(f: Any) -> np.ndarray:
+    """obs/stop of every row of an open file: the stop rule's code (hpcepm.model.stops); a file written
+    before the column holds stops.LEGACY_CODE (a run to gamma_max) everywhere."""
+    from ..model import stops
+
+    n = f[STATUS.path].shape[0]
+    return np.asarray(f["obs/stop"][...]) if "obs/stop" in f else np.full(n, stops.LEGACY_CODE)
 
 
 def _check_stop_rules(f: Any, path: str | Path, keys: list[str], tasks: Sequence[Any]) -> None:
@@ -344,7 +353,7 @@ def _check_stop_rules(f: Any, path: str | Path, keys: list[str], tasks: Sequence
 
     want = {key_str(t.key): stops.get(t.params.stop).code for t in tasks}
     done = f[STATUS.path][:] == DONE
-    codes = f["obs/stop"][:] if "obs/stop" in f else np.full(len(keys), stops.LEGACY_CODE)
+    codes = stop_codes(f)
     bad = [(k, stops.by_code(c).name) for k, c, d in zip(keys, codes, done, strict=True)
            if d and k in want and stops.by_code(c).code != want[k]]
     if bad:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model import stops
-from .schema import DONE, STATUS, STATUS_NAMES, attr_str, check_format, file_keys, open_ro
+from .schema import DONE, STATUS, STATUS_NAMES, attr_str, check_format, file_keys, open_ro, stop_codes
 from .sidecar import checkpoint_keys
 
 # The --status columns, in print order.
@@ -52,8 +52,7 @@ def summary(path: str | Path) -> Summary:
         dim, L, status = t["dim"][:], t["L"][:], t[STATUS.name][:]
         hosts = sorted({h.decode() for h in t["host"][:] if h})
         keys = file_keys(f)
-        codes = f["obs/stop"][:] if "obs/stop" in f else np.full(len(keys), stops.LEGACY_CODE)
-        early = [not stops.by_code(c).full_curves for c in codes]
+        early = stops.ended_early(stop_codes(f))
         info = tuple(attr_str(f.attrs.get(k, "")) for k in ("job_name", "job_hash", "created", "updated"))
     ck = checkpoint_keys(path)
     rows: dict[tuple[int, int], dict[str, int]] = {}
