@@ -67,7 +67,7 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
     (
         "planner ignores the rule",
         "hpcepm/plan/planner.py",
-        "job.variant, rules[(dim, L, x)])",
+        "job.variant, rule)",
         "job.variant)",
         [f"{T}::test_planner_predicts_the_stopped_cost"],
     ),
