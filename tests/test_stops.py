@@ -573,8 +573,12 @@ def test_stopped_task_interrupted_before_its_stop_resumes_bitwise(tmp_path, how)
             os.kill(pid, signal.SIGTERM)
             os.kill(pid, signal.SIGCONT)
     mh.wait_gone(proc, 60)
+    # kill -9 leaves the frozen checkpoint; after SIGTERM the task may still finish before its next poll of
+    # the signal (every 0.2 s), and then there is rightly nothing to resume
+    resumable = bool(list(ckpt.glob("*.npz")))
+    assert resumable or how == "sigterm"
     r = mh.run_campaign(None, str(run_dir / "job.yaml"), timeout=300)
-    assert r.returncode == 0 and "from its checkpoint at gamma=" in r.stderr, r.stderr
+    assert r.returncode == 0 and (not resumable or "from its checkpoint at gamma=" in r.stderr), r.stderr
     a, b = _rows(ref_dir / "out.h5"), _rows(run_dir / "out.h5")
     for k in a:
         assert a[k][1] == b[k][1] == 1 and a[k][0]["stop"] == 1
