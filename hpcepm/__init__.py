@@ -4,4 +4,4 @@ from ._numba import configure as _configure_numba
 
 _configure_numba()  # before any sub-package imports numba (hpcepm/_numba.py)
 
-__version__ = "0.1.0"
+__version__ = "0.3.0"

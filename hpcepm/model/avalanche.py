@@ -2,9 +2,9 @@
 
 Exactly the operations of engine.Simulation._python_step, in the same order (a test checks the two give
 the same bits); the engine hands a step back to Python when it needs an FFT, a draw block refill, the
-threshold skip rule or the step limit (status codes below). Numba's on-disk cache keys _sparse_steps on
-this file only: after editing sparse.py or observables.py in place, delete
-hpcepm/model/__pycache__/avalanche.*.nbi so that it is compiled again with them.
+threshold skip rule or the step limit (status codes below). Numba's on-disk cache lives in a folder named
+after a hash of every source of hpcepm/model (hpcepm/_numba.py), so an edit of sparse.py or observables.py
+recompiles this loop with them.
 """
 
 from __future__ import annotations

@@ -16,7 +16,8 @@ Conventions:
                     task key (dim, L, R, M, sample) carries M = NaN in Python (NO_M); the key string
                     leaves M out. NaN != NaN, so rows are matched by key string, never by tuple
     key string      key_str(key) = hpcepm.job.tasks.key_string: "D2_L16_R0.5_s3", "D3_L8_R0.45_M1.25_s1"
-    threads         job-wide (part of the model hash): root attribute `threads`. Files written by
+    threads         job-wide, not part of the model hash (every count gives the same bits): root
+                    attribute `threads`. Files written by
                     hpcepm 0.1 have instead a tasks/threads column (THREADS_V0_1); they are read,
                     extended (new rows get the column filled) and merged as they are
 """
