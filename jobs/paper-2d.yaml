@@ -1,24 +1,28 @@
 # The 2D campaign of Rossi, Biroli, Ozawa, Tarjus, Zamponi (arXiv:2204.10683), for a cluster.
 # Sizes L = 256 ... 4096 with the paper's sample counts (1000-2000 / 400-600 / 400-600 / 200-400 /
-# 100-200): the upper count in a dense core around the chi_dis peak, the lower one on the wings.
+# 100-200): the upper count in a dense core around the chi_dis peak, the lower one on the low wing; the
+# high wing gets the samples R_o needs (below).
 # Windows: the paper's fit R_c(N) = 0.35 - 0.61 N^-0.14 puts the peak at R_c = 0.221 / 0.244 / 0.262 /
 # 0.278 / 0.291 (L = 256 ... 4096); a scan of L = 256 with this engine puts it at 0.23. Per L:
 #   core       R_c - 0.03 ... R_c + 0.04, step 0.01 (8 values: the peak, its height, the parabola fit)
 #   wings      0.10 below the core and up to ~0.44 above it, step 0.02 (the FWHM and the collapse need
 #              chi_dis below half maximum on both sides; above: the overshoot onset R_o ~ 0.36)
-# 5 L x 8 core + 61 wing values, with the samples above = 57700 tasks.
+# 5 L x 8 core + 61 wing values, with the samples here = 53640 tasks.
 # Stop rules (README, "Stop rules"): the core and low wing end each sample once Delta n_max is final
 # (stop: dn_final, exact); the high wing, which serves R_o and the stress-strain curves, keeps full
 # curves (stop: gamma_max).
+# High-wing samples (README, "High-wing sample counts"): R_o needs the mean stress-strain curve only, whose
+# per-sample scatter falls as L^-0.84 (python -m benchmarks.overshoot_samples); n(L) = 1000 (L/256)^-1.66,
+# to the nearest 10 and at least 40, gives every L the standard error of L = 256 with 1000:
+# 1000 / 320 / 100 / 40 / 40.
 # Predicted cost (`hpcepm-campaign jobs/paper-2d.yaml --plan --slurm ntasks=129,cpus-per-task=1,
 # time=24:00:00`, packaged calibration; 2-sigma ranges, which a pilot's `--calibrate` narrows):
-#   L = 256: 0.80 s per sample, 6.7 core-hours   L = 512: 14 s, 39      L = 1024: 4.4 min, 702
-#   L = 2048: 79 min, 7.1e3 (1.8e3 .. 5.2e4)     L = 4096: 34 h, 9.2e4 (1.4e4 .. 2.0e6)
-#   total 1.0e5 core-hours (1.6e4 .. 2.1e6); one 128-core node: 32 d of computing, 32 requeues;
-#   1.6 GiB per worker (202 GiB per node), result file 193 MiB, 56 GiB of checkpoints.
-#   Every sample run to gamma_max (before the stop rules): 2.8e5 core-hours (6.0e4 .. 1.4e6), 92 d.
-#   L = 4096 is 92 % of it, and its high wing (full curves, 100 samples x 6 R) 71 % of that: size it
-#   after the pilot, with `--refine --budget`.
+#   L = 256: 0.80 s per sample, 6.7 core-hours   L = 512: 12 s, 32       L = 1024: 2.1 min, 258
+#   L = 2048: 37 min, 2.8e3 (4.2e2 .. 3.8e4)     L = 4096: 22.5 h, 5.3e4 (5.8e3 .. 1.8e6)
+#   total 5.6e4 core-hours (6.3e3 .. 1.9e6); one 128-core node: 18 d of computing, 18 requeues;
+#   1.6 GiB per worker (202 GiB per node), result file 180 MiB, 56 GiB of checkpoints.
+#   Before: every sample run to gamma_max, 2.8e5 core-hours (6.0e4 .. 1.4e6), 92 d; with the stop rules
+#   and the paper's 200-100 samples on the high wings, 1.0e5 (L = 4096's high wing alone 6.5e4).
 # Before submitting: run jobs/paper-2d-pilot.yaml, then --plan --calibrate and --refine on its result
 # (README, "Planning a campaign"). Seeds are keyed by the R value: R values or samples added later (by
 # --refine) extend the same result file, and the pilot's rows are the first samples of these tasks.
@@ -42,16 +46,16 @@ ensembles:
   # L = 512: paper R_c = 0.244
   - {dim: 2, L: 512, R: {start: 0.21, stop: 0.28, step: 0.01}, samples: 600}   # core
   - {dim: 2, L: 512, R: {start: 0.11, stop: 0.19, step: 0.02}, samples: 400}   # low wing
-  - {dim: 2, L: 512, R: {start: 0.3, stop: 0.44, step: 0.02}, samples: 400, stop: gamma_max}   # high wing, R_o: full curves
+  - {dim: 2, L: 512, R: {start: 0.3, stop: 0.44, step: 0.02}, samples: 320, stop: gamma_max}   # high wing, R_o: full curves
   # L = 1024: paper R_c = 0.262
   - {dim: 2, L: 1024, R: {start: 0.23, stop: 0.3, step: 0.01}, samples: 600}   # core
   - {dim: 2, L: 1024, R: {start: 0.13, stop: 0.21, step: 0.02}, samples: 400}   # low wing
-  - {dim: 2, L: 1024, R: {start: 0.32, stop: 0.44, step: 0.02}, samples: 400, stop: gamma_max}   # high wing, R_o: full curves
+  - {dim: 2, L: 1024, R: {start: 0.32, stop: 0.44, step: 0.02}, samples: 100, stop: gamma_max}   # high wing, R_o: full curves
   # L = 2048: paper R_c = 0.278
   - {dim: 2, L: 2048, R: {start: 0.24, stop: 0.31, step: 0.01}, samples: 400}   # core
   - {dim: 2, L: 2048, R: {start: 0.14, stop: 0.22, step: 0.02}, samples: 200}   # low wing
-  - {dim: 2, L: 2048, R: {start: 0.33, stop: 0.43, step: 0.02}, samples: 200, stop: gamma_max}   # high wing, R_o: full curves
+  - {dim: 2, L: 2048, R: {start: 0.33, stop: 0.43, step: 0.02}, samples: 40, stop: gamma_max}   # high wing, R_o: full curves
   # L = 4096: paper R_c = 0.291
   - {dim: 2, L: 4096, R: {start: 0.26, stop: 0.33, step: 0.01}, samples: 200}   # core
   - {dim: 2, L: 4096, R: {start: 0.16, stop: 0.24, step: 0.02}, samples: 100}   # low wing
-  - {dim: 2, L: 4096, R: {start: 0.35, stop: 0.45, step: 0.02}, samples: 100, stop: gamma_max}   # high wing, R_o: full curves
+  - {dim: 2, L: 4096, R: {start: 0.35, stop: 0.45, step: 0.02}, samples: 40, stop: gamma_max}   # high wing, R_o: full curves

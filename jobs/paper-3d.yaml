@@ -1,24 +1,29 @@
 # The 3D campaign of Rossi, Biroli, Ozawa, Tarjus, Zamponi (arXiv:2204.10683), for a cluster.
 # Sizes L = 48, 64, 80, 104, 128, 164 with the paper's sample counts (800-2000 / 800-1000 / 800-1000 /
 # 400-1000 / 200-500 / 100-200): the upper count in a dense core around the chi_dis peak, the lower one
-# on the wings.
+# on the low wing; the high wing gets the samples R_o needs (below).
 # Windows: the paper's peak positions run from R_c = 0.27 (L = 48) to 0.37 (L = 164) (here interpolated
 # linearly in ln L: 0.27 / 0.293 / 0.312 / 0.333 / 0.350 / 0.370); this engine measures the peak of
 # 3D L = 48 higher, near 0.32 (40 samples per R: chi_dis 1564 / 2717 / 1155 at R = 0.28 / 0.32 / 0.36).
 # Per L, so that both are inside:
 #   core       R_c - 0.02 ... R_c + 0.08, step 0.01 (11 values)
 #   wings      0.10 on each side of the core, step 0.02 (10 values: the FWHM and the collapse)
-# 6 L x 21 values, with the samples above = 93700 tasks.
+# 6 L x 21 values, with the samples here = 86450 tasks.
 # Stop rules (README, "Stop rules"): the core and low wing end each sample once Delta n_max is final
 # (stop: dn_final, exact); the high wing, which serves R_o and the stress-strain curves, keeps full
 # curves (stop: gamma_max).
+# High-wing samples (README, "High-wing sample counts"): the per-sample scatter of the overshoot falls as
+# L^-1.24 at the least (python -m benchmarks.overshoot_samples); n(L) = 800 (L/48)^-2.48,
+# to the nearest 10 and at least 40, gives every L the standard error of L = 48 with 800:
+# 800 / 390 / 230 / 120 / 70 / 40.
 # Predicted cost (`hpcepm-campaign jobs/paper-3d.yaml --plan --slurm ntasks=129,cpus-per-task=1,
 # time=24:00:00`, packaged calibration; 2-sigma ranges, which a pilot's `--calibrate` narrows):
-#   L = 48: 5.3 s per sample, 44 core-hours      L = 64: 29 s, 152       L = 80: 110 s, 582
-#   L = 104: 6.7 min, 1.7e3                      L = 128: 27 min, 3.3e3  L = 164: 4.0 h, 1.3e4 (2.1e3 .. 7.7e4)
-#   total 1.8e4 core-hours (3.7e3 .. 1.0e5); one 128-core node: 6 d of computing, 6 requeues;
-#   0.6 GiB per worker (73 GiB per node), result file 318 MiB, 15 GiB of checkpoints.
-#   Every sample run to gamma_max (before the stop rules): 6.2e4 core-hours (1.3e4 .. 3.3e5), 20 d.
+#   L = 48: 5.3 s per sample, 44 core-hours      L = 64: 21 s, 99        L = 80: 67 s, 301
+#   L = 104: 4.8 min, 1.1e3                      L = 128: 20 min, 2.3e3  L = 164: 3.0 h, 8.7e3 (1.4e3 .. 5.5e4)
+#   total 1.25e4 core-hours (2.3e3 .. 7.1e4); one 128-core node: 4 d of computing, 4 requeues;
+#   0.6 GiB per worker (73 GiB per node), result file 295 MiB, 15 GiB of checkpoints.
+#   Before: every sample run to gamma_max, 6.2e4 core-hours (1.3e4 .. 3.3e5), 20 d; with the stop rules
+#   and the paper's counts on the high wings, 1.8e4.
 # Before submitting: run jobs/paper-3d-pilot.yaml, then --plan --calibrate and --refine on its result
 # (README, "Planning a campaign"). Seeds are keyed by the R value: R values or samples added later (by
 # --refine) extend the same result file, and the pilot's rows are the first samples of these tasks.
@@ -38,20 +43,20 @@ ensembles:
   # L = 64: paper R_c ~ 0.293
   - {dim: 3, L: 64, R: {start: 0.27, stop: 0.37, step: 0.01}, samples: 1000}   # core
   - {dim: 3, L: 64, R: {start: 0.17, stop: 0.25, step: 0.02}, samples: 800}   # low wing
-  - {dim: 3, L: 64, R: {start: 0.39, stop: 0.47, step: 0.02}, samples: 800, stop: gamma_max}   # high wing, R_o: full curves
+  - {dim: 3, L: 64, R: {start: 0.39, stop: 0.47, step: 0.02}, samples: 390, stop: gamma_max}   # high wing, R_o: full curves
   # L = 80: paper R_c ~ 0.312
   - {dim: 3, L: 80, R: {start: 0.29, stop: 0.39, step: 0.01}, samples: 1000}   # core
   - {dim: 3, L: 80, R: {start: 0.19, stop: 0.27, step: 0.02}, samples: 800}   # low wing
-  - {dim: 3, L: 80, R: {start: 0.41, stop: 0.49, step: 0.02}, samples: 800, stop: gamma_max}   # high wing, R_o: full curves
+  - {dim: 3, L: 80, R: {start: 0.41, stop: 0.49, step: 0.02}, samples: 230, stop: gamma_max}   # high wing, R_o: full curves
   # L = 104: paper R_c ~ 0.333
   - {dim: 3, L: 104, R: {start: 0.31, stop: 0.41, step: 0.01}, samples: 1000}   # core
   - {dim: 3, L: 104, R: {start: 0.21, stop: 0.29, step: 0.02}, samples: 400}   # low wing
-  - {dim: 3, L: 104, R: {start: 0.43, stop: 0.51, step: 0.02}, samples: 400, stop: gamma_max}   # high wing, R_o: full curves
+  - {dim: 3, L: 104, R: {start: 0.43, stop: 0.51, step: 0.02}, samples: 120, stop: gamma_max}   # high wing, R_o: full curves
   # L = 128: paper R_c ~ 0.350
   - {dim: 3, L: 128, R: {start: 0.33, stop: 0.43, step: 0.01}, samples: 500}   # core
   - {dim: 3, L: 128, R: {start: 0.23, stop: 0.31, step: 0.02}, samples: 200}   # low wing
-  - {dim: 3, L: 128, R: {start: 0.45, stop: 0.53, step: 0.02}, samples: 200, stop: gamma_max}   # high wing, R_o: full curves
+  - {dim: 3, L: 128, R: {start: 0.45, stop: 0.53, step: 0.02}, samples: 70, stop: gamma_max}   # high wing, R_o: full curves
   # L = 164: paper R_c ~ 0.370
   - {dim: 3, L: 164, R: {start: 0.35, stop: 0.45, step: 0.01}, samples: 200}   # core
   - {dim: 3, L: 164, R: {start: 0.25, stop: 0.33, step: 0.02}, samples: 100}   # low wing
-  - {dim: 3, L: 164, R: {start: 0.47, stop: 0.55, step: 0.02}, samples: 100, stop: gamma_max}   # high wing, R_o: full curves
+  - {dim: 3, L: 164, R: {start: 0.47, stop: 0.55, step: 0.02}, samples: 40, stop: gamma_max}   # high wing, R_o: full curves

@@ -543,10 +543,19 @@ def test_shipped_job_contents() -> None:
         128: (200, 500),
         164: (100, 200),
     }
+    # the high wings (full curves, for R_o): the samples that give the overshoot's standard error of the
+    # smallest L (README, "High-wing sample counts"): n_ref (L / L_ref)^(-2a) to the nearest 10, >= 40
+    wing = {2: (256, 1000, 0.83), 3: (48, 800, 1.24)}
     for job, ranges in ((p2, ranges2), (p3, ranges3)):
         for e in job.ensembles:
             for L, n in e.samples.items():
-                assert ranges[L][0] <= n <= ranges[L][1], (job.name, L, n)
+                if e.stop == "gamma_max":
+                    L_ref, n_ref, a = wing[e.dim]
+                    want = max(40, round(n_ref * (L / L_ref) ** (-2 * a) / 10) * 10)
+                    assert n == min(want, ranges[L][0]), (job.name, L, n, want)
+                else:
+                    assert ranges[L][0] <= n <= ranges[L][1], (job.name, L, n)
+                    assert e.stop == "dn_final", (job.name, L)
         assert all(math.isfinite(t.params.R) for t in job.tasks()[:10])
 
 
