@@ -472,3 +472,23 @@ def test_pilot_jobs_feed_the_paper_jobs(dim):
     m = CostModel.load(PACKAGED)
     top = max(t.params.L for t in pilot.tasks())
     assert 60 < m.predict(dim, top, 0.3, 2.0).seconds < 3600  # the largest pilot samples take minutes
+
+
+@pytest.mark.parametrize("dim,L", [(2, 32), (3, 8)])
+def test_unit_timer_runs_the_engines_sparse_kernel(dim, L):
+    """The calibration's sparse-step timer (plan.units.Bench.sparse, a numba loop) is the engine's kernel
+    with Propagator.sparse_args(): bitwise the state of the same steps through the public apply_sparse,
+    and the same count of unstable sites. (Its former copy of the argument list drifted from the kernel,
+    a broad except hid the error, and the timer silently fell back to one Python call per step.)"""
+    from hpcepm.plan.units import POOL, Bench
+
+    for k in (1, 8):
+        b = Bench(dim, L)
+        b.th[b.pool[:3].ravel()] = 1e-3  # these sites become unstable: the scan must count them
+        s0, th = b.s.copy(), b.th
+        nu = b.sparse(k, reps=3)
+        ref, unstable, nu_ref = s0.copy(), np.zeros_like(b.unstable), 0
+        for r in range(3):
+            nu_ref += b.prop.apply_sparse(ref, b.pool[r % POOL], b.d, k, th, 0.0, unstable)
+        assert np.array_equal(b.s, ref)
+        assert nu == nu_ref > 0

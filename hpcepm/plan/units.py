@@ -42,6 +42,7 @@ import numba
 import numpy as np
 
 from ..model.propagator import sparse_apply_scan
+from ..model.workers import use_threads
 
 UNIT_NAMES = ("trigger", "sparse1", "site", "fft")
 
@@ -63,14 +64,17 @@ POOL = 64  # site sets cycled through: the steps' kernel rows come from all over
 # table), as in a run, instead of staying in the cache as they would for one fixed site
 
 
-@numba.njit(cache=True)
-def _sparse_loop(reps, s, kern, use_table, n0, n1, n2, pool, k, d, th, unstable, c0, c1, c2):
-    """reps sparse steps of k sites with the fused scan, inside numba as the engine runs them."""
+@numba.njit(cache=False)
+def _sparse_loop(reps, s, args, pool, k, d, th, unstable):
+    """reps sparse steps of k sites with the fused scan, inside numba as the engine runs them. `args` is
+    Propagator.sparse_args() itself, spliced into the call, so the timer cannot drift from the kernel's
+    argument order (a changed interface fails to compile here instead of being timed another way).
+    Not cached on disk: numba 0.6x reloads a cached function that splices a tuple of arrays into another
+    module's jitted call into a segmentation fault (seen here: the compiling process runs, every later
+    one crashes), so each calibration compiles it once, in about a second."""
     nu = 0
     for r in range(reps):
-        nu += sparse_apply_scan(
-            s, kern, use_table, n0, n1, n2, pool[r % pool.shape[0]], d, k, th, 0.0, unstable, c0, c1, c2
-        )
+        nu += sparse_apply_scan(s, *args, pool[r % pool.shape[0]], d, k, th, 0.0, unstable, True)
     return nu
 
 
@@ -95,58 +99,17 @@ class Bench:
         self.k_fft = k
         self.fsites = rng.choice(N, size=k, replace=False).astype(np.int64)
         self.fd = rng.standard_normal(k) * 1e-12
-        self.numba_loop = True
-        try:
-            self._sargs = self.prop.sparse_args()
-            _sparse_loop(
-                1,
-                self.s,
-                self._sargs[0],
-                self._sargs[1],
-                *self._sargs[2:5],
-                self.pool,
-                1,
-                self.d,
-                self.th,
-                self.unstable,
-                *self._sargs[5:8],
-            )
-        except Exception:  # an engine whose sparse kernel has another interface: time it from Python
-            self.numba_loop = False
-        self._i = 0
 
     def trigger(self) -> None:
         self.prop.next_trigger(self.s, self.th, 0.0)
 
-    def sparse(self, k: int, reps: int = 1) -> None:
-        """reps sparse steps of k random sites."""
-        if self.numba_loop:
-            a = self._sargs
-            _sparse_loop(
-                reps,
-                self.s,
-                a[0],
-                a[1],
-                a[2],
-                a[3],
-                a[4],
-                self.pool,
-                k,
-                self.d,
-                self.th,
-                self.unstable,
-                a[5],
-                a[6],
-                a[7],
-            )
-            return
-        for _ in range(reps):
-            self._i = (self._i + 1) % POOL
-            sites = self.pool[self._i]
-            if k == 1:
-                self.prop.apply_scan(self.s, sites, self.d, 1, self.th, 0.0, self.unstable)
-            else:
-                self.prop.apply_sparse(self.s, sites, self.d, k, self.th, 0.0, self.unstable)
+    def sparse(self, k: int, reps: int = 1) -> int:
+        """reps sparse steps of k sites of the pool (8 at most: the scratch of sparse_args holds k_star),
+        the r-th on pool set r mod POOL; returns the scan's count of unstable sites summed over them."""
+        if self.prop.parallel:
+            use_threads(self.prop.threads)
+        return int(_sparse_loop(reps, self.s, self.prop.sparse_args(), self.pool, k, self.d, self.th,
+                                self.unstable))
 
     def fft(self) -> None:
         self.prop.apply_fft(self.s, self.fsites, self.fd, self.k_fft, self.th, 0.0, self.unstable)
