@@ -2,8 +2,9 @@
 
 The columns are hpcepm.results.schema.columns() (the declared layout); the values are chosen here.
 
-`write_results(path, tasks, ...)` writes any set of rows; `scaling_campaign(...)` makes rows whose
-chi_dis follows a chosen scaling form; `overshoot_curves(...)` plants a stress overshoot below a chosen R.
+`write_results(path, tasks, ...)` writes any set of rows; `scaling_rows(...)` makes rows whose chi_dis
+follows a chosen scaling form (`window_rows(...)`: on an R window around each L's R_c(L), as a campaign's
+adaptive windows are); `overshoot_curves(...)` plants a stress overshoot below a chosen R.
 """
 
 from __future__ import annotations
@@ -149,6 +150,10 @@ class Scaling:
         Rc, w = self.Rc(N), np.asarray(N, float) ** (-self.c)
         return Rc / (1 - w) - Rc / (1 + w)
 
+    def fwhm_r(self, N):
+        """Exact FWHM in r = (R - Rc) / R: u = r N^c = +-1, so 2 N^-c, free of the drift of Rc(N)."""
+        return 2.0 * np.asarray(N, float) ** (-self.c)
+
 
 def scaling_rows(
     model: Scaling,
@@ -190,6 +195,20 @@ def scaling_rows(
         n=np.clip(plain_curves(T, gamma, rng), 0, 1),
     )
     return rows, gamma
+
+
+def window_rows(model: Scaling, dim: int, Ls, u: np.ndarray, samples: int, rng: np.random.Generator,
+                K: int = 4) -> tuple[Rows, np.ndarray]:
+    """scaling_rows on a window per L: R = Rc(N) / (1 - u N^-c) for the scaling variables u given (u = +-1
+    are the half-maximum points), R rounded to 1e-6."""
+    parts, gamma = [], grid(K)
+    for L in Ls:
+        N = L**dim
+        Rs = np.round(model.Rc(N) / (1 - np.asarray(u, float) * float(N) ** (-model.c)), 6)
+        part, gamma = scaling_rows(model, dim, [L], list(Rs), samples, rng, K=K)
+        parts.append(part)
+    names = ("dim", "L", "R", "M", "sample", "status", "cpu_s", "dn_max", "dsig_max", "sigma", "n")
+    return Rows(*(np.concatenate([getattr(p, f) for p in parts]) for f in names)), gamma
 
 
 def job_hash(name: str) -> str:

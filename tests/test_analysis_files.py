@@ -229,6 +229,11 @@ def test_report_files_and_figures(full_report):
     for part in (
         "## Points",
         "## Per L",
+        "## Per L: R_c(L) three ways",
+        "| argmax on the R grid | parabola vertex | collapse-adjusted |",
+        "| FWHM in R | FWHM in r |",
+        "R_o (from large R) | zero of O from small R |",
+        "c (FWHM in r ~ N^-c) | nu = 1/(D c) | FWHM in R: c, nu |",
         "## Exponents across L",
         "## Error against run time",
         "Overshoot rule",

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from hpcepm.analysis.cost import subsample_sizes
-from hpcepm.analysis.overshoot import overshoot, overshoot_onset
-from hpcepm.analysis.peaks import find_peak, parabola_vertex
+from hpcepm.analysis.overshoot import crossing_from_above, overshoot, overshoot_onset, zero_crossing
+from hpcepm.analysis.peaks import find_peak, parabola_vertex, peak_with_errors
 from hpcepm.analysis.scaling import Curve, collapse, collapse_quality, powerlaw_fit, rc_fit
 from hpcepm.analysis.stats import bootstrap_rng, bootstrap_variances, control_value, obs_stats
 
@@ -76,6 +76,69 @@ def test_fwhm_exact_for_piecewise_linear_peak():
     p = find_peak(x, y)
     assert p.fwhm == pytest.approx(2 * (1 - p.height / 2), abs=1e-12)
     assert p.x_left == pytest.approx(-(1 - p.height / 2), abs=1e-12)
+
+
+def test_fwhm_r_is_x_c_times_difference_of_inverse_crossings():
+    # FWHM_r = r(x_right) - r(x_left) = x_c (1/x_left - 1/x_right), r = (x - x_c) / x.
+    x = np.linspace(0.1, 0.9, 17)
+    y = np.maximum(1.0 - np.abs(x - 0.47) / 0.3, 0.0)
+    p = find_peak(x, y)
+    assert p.reason == "" and p.x_left > 0
+    assert p.fwhm_r == pytest.approx(p.x_c * (1 / p.x_left - 1 / p.x_right), rel=1e-14)
+    r = (np.array([p.x_left, p.x_right]) - p.x_c) / np.array([p.x_left, p.x_right])
+    assert p.fwhm_r == pytest.approx(r[1] - r[0], rel=1e-12)
+    # For x = 1/M the same formula is the width in r = 1 - M / M_c.
+    M_l, M_r, M_c = 1 / p.x_left, 1 / p.x_right, 1 / p.x_c
+    assert p.fwhm_r == pytest.approx((1 - M_r / M_c) - (1 - M_l / M_c), rel=1e-12)
+    # x_argmax is the grid x of the largest chi, the parabola vertex is not on the grid.
+    assert p.x_argmax == x[np.argmax(y)] and p.x_argmax != p.x_c
+    q = find_peak(x - 0.4, y)  # the left crossing now at x < 0: r is undefined there
+    assert math.isfinite(q.fwhm) and math.isnan(q.fwhm_r) and "x <= 0" in q.reason
+
+
+def test_fwhm_r_errors_use_each_replicates_own_x_c_and_censor_its_crossings():
+    # Replicates: the peak moved by d_b (their own x_c), and one that stays above half maximum on the large-x
+    # side, censored there at the scan's end as the FWHM in x is: x_c_b (1/x_left_b - 1/x_end).
+    x = np.linspace(0.1, 0.9, 33)
+
+    def tent(c: float, w: float = 0.2) -> np.ndarray:
+        return np.maximum(1.0 - np.abs(x - c) / w, 0.0)
+
+    shifts = [-0.06, -0.02, 0.0, 0.03, 0.07]
+    boot = np.stack([tent(0.45 + d) for d in shifts] + [np.maximum(tent(0.8, 0.4), 0.2 * (x > 0.6))])
+    ps = peak_with_errors(x, tent(0.45), boot)
+    reps = [find_peak(x, b) for b in boot]
+    want = [r.x_c * (1 / r.x_left - 1 / r.x_right) for r in reps[:-1]]
+    last = reps[-1]
+    assert math.isfinite(last.x_c) and math.isnan(last.x_right)
+    censored = want + [last.x_c * (1 / last.x_left - 1 / x[-1])]
+    np.testing.assert_allclose(ps.boot_fwhm_r[:-1], want, rtol=1e-12)
+    assert math.isnan(ps.boot_fwhm_r[-1])
+    assert ps.fwhm_r_err == pytest.approx(np.std(censored, ddof=1), rel=1e-12)
+    assert ps.fwhm_r_err_bracketed == pytest.approx(np.std(want, ddof=1), rel=1e-12)
+    assert ps.x_argmax_err == pytest.approx(np.std([x[np.argmax(b)] for b in boot], ddof=1), rel=1e-12)
+
+
+def test_R_o_scans_down_from_large_x_zero_crossing_from_small_x_beside_it():
+    # O(x) crosses zero three times (0.2-0.3, 0.3-0.4, 0.5-0.6); SE = 0.03, z = 3: significant iff amp > 0.09.
+    # From large x: j_s = 0.5 (amp = 0.2), the first amp <= 0 above it at 0.6: x_o = 0.5 + 0.1 * 0.2 / 0.4.
+    # From small x: the first amp <= 0 at 0.3: x_o = 0.2 + 0.1 * 0.3 / 0.4.
+    x = np.round(np.arange(0.1, 0.75, 0.1), 10)
+    amp = np.array([0.5, 0.3, -0.1, 0.4, 0.2, -0.2, -0.1])
+    se = np.full(x.size, 0.03)
+    assert crossing_from_above(x, amp, se, 3.0) == (pytest.approx(0.55, abs=1e-14), "")
+    assert zero_crossing(x, amp) == (pytest.approx(0.275, abs=1e-14), "")
+    b = overshoot_onset(x, amp > 3.0 * se)  # the significance bracket holds the paper's x_o
+    assert (b.x_o, b.x_upper) == (0.5, 0.6)
+    # A positive amp above x_s that no point confirms (0.05 < 0.09) does not move x_o ...
+    noisy = np.append(amp[:-1], [0.05, -0.1])
+    assert crossing_from_above(np.append(x, 0.8), noisy, np.full(8, 0.03), 3.0)[0] == pytest.approx(0.55)
+    # ... a significant one does: x_s = 0.7, crossing at 0.7 + 0.1 * 0.2 / 0.3.
+    back = np.append(amp[:-1], [0.2, -0.1])
+    want = 0.7 + 0.1 * 0.2 / 0.3
+    assert crossing_from_above(np.append(x, 0.8), back, np.full(8, 0.03), 3.0)[0] == pytest.approx(want)
+    assert "below the scanned range" in crossing_from_above(x, amp, np.full(x.size, 1.0), 3.0)[1]
+    assert "above the scanned range" in crossing_from_above(x[:5], amp[:5], se[:5], 3.0)[1]
 
 
 def test_peak_at_edge_not_bracketed():

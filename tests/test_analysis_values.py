@@ -138,6 +138,49 @@ def test_exponents_in_paper_variables(report):
         assert abs(g - want) < 3 * dg and 0 < dg < bound, (g, dg, want)
 
 
+def test_width_exponent_from_fwhm_in_r(report):
+    """exponents.fwhm_r_fit is the power-law fit of per_L *_fwhm_r (errors *_fwhm_r_err) against N, with
+    nu = 1/(D c) (the reported width exponent); fwhm_fit, the FWHM in R, beside it."""
+    _, _, s = report
+    for name in ("dn_max", "dsig_max"):
+        e = s["exponents"]["D2"][name]
+        N = np.array([r["N"] for r in s["per_L"]], dtype=float)
+        for key, col in (("fwhm_r_fit", "fwhm_r"), ("fwhm_fit", "fwhm")):
+            f = powerlaw_fit(N, np.array([r[f"{name}_{col}"] for r in s["per_L"]], dtype=float),
+                             np.array([r[f"{name}_{col}_err"] for r in s["per_L"]], dtype=float))
+            got = e[key]
+            assert got["c"] == pytest.approx(-f.params["s"], rel=1e-12) and got["n_L"] == len(LS)
+            assert got["c_err"] == pytest.approx(f.errors["s"], rel=1e-12)
+            assert got["nu"] == pytest.approx(1 / (2 * got["c"]), rel=1e-12)
+            assert got["nu_err"] == pytest.approx(got["c_err"] / (2 * got["c"] ** 2), rel=1e-12)
+        for r in s["per_L"]:  # the planted FWHM_r = 2 N^-c; in R it is about R_c(L) times that
+            assert abs(r[f"{name}_fwhm_r"] - float(MODEL.fwhm_r(r["N"]))) < 3 * r[f"{name}_fwhm_r_err"]
+            assert r[f"{name}_fwhm_r_err_bracketed"] <= r[f"{name}_fwhm_r_err"] + 1e-15
+
+
+def test_x_c_three_ways_per_L(report):
+    """Per L: *_x_argmax is the grid R of the largest chi_dis among that L's points; *_x_c the parabola
+    vertex; *_x_c_adjusted the x_c(L) of the collapse with x_c(L) adjusted (collapse_adjusted_x_c)."""
+    _, _, s = report
+    for name in ("dn_max", "dsig_max"):
+        adjusted = {row["L"]: row for row in s["exponents"]["D2"][name]["collapse_adjusted_x_c"]["x_c_per_L"]}
+        assert sorted(adjusted) == LS
+        for r in s["per_L"]:
+            pts = [p for p in s["points"] if p["L"] == r["L"] and p[f"chi_{name}"] is not None]
+            best = max(pts, key=lambda p: p[f"chi_{name}"])
+            assert r[f"{name}_x_argmax"] == best["R"]
+            assert 0 < r[f"{name}_x_argmax_err"] < 0.1
+            assert r[f"{name}_x_c_adjusted"] == adjusted[r["L"]]["x_c"]
+            assert r[f"{name}_x_c_adjusted_err"] == adjusted[r["L"]]["x_c_err"]
+            Rc = float(MODEL.Rc(r["N"]))
+            assert abs(r[f"{name}_x_c"] - Rc) < 3 * r[f"{name}_x_c_err"]
+            assert abs(r[f"{name}_x_c_adjusted"] - Rc) < 3 * r[f"{name}_x_c_adjusted_err"] + 1e-3
+            # chi_dis noise (7% per point) moves the grid maximum, a step (0.03) or two from the vertex
+            assert abs(r[f"{name}_x_argmax"] - r[f"{name}_x_c"]) <= 2 * 0.03 + 1e-12
+        # the three are different numbers: the grid point, the vertex between grid points, the fit
+        assert any(r[f"{name}_x_argmax"] != r[f"{name}_x_c"] != r[f"{name}_x_c_adjusted"] for r in s["per_L"])
+
+
 def test_overshoot_z_sets_the_threshold(report, tmp_path):
     """--overshoot-z Z: a point overshoots iff its overshoot exceeds Z standard errors; recorded in the
     options; a larger Z never adds overshooting points."""

@@ -89,27 +89,36 @@ def fig_peak_fwhm(a: Analysis, dr: DimResult, out: Path) -> str | None:
     heights = [lr.peaks[n].peak.height for lr in dr.Ls for n in ("dn_max", "dsig_max")]
     if not np.any(np.isfinite(heights)):
         return None
-    fig, ax = _figure(1, 2)
-    for j, (what, fits) in enumerate((("peak height", dr.peak_fit), ("FWHM", dr.fwhm_fit))):
+    fig, ax = _figure(2, 2)
+    c, D = a.control, dr.dim
+    panels = (("peak height", dr.peak_fit, lambda p: (p.peak.height, p.height_err)),
+              (f"FWHM in {c}", dr.fwhm_fit, lambda p: (p.peak.fwhm, p.fwhm_err)),
+              (f"FWHM in r = ({c} - {c}_c(L))/{c}", dr.fwhm_r_fit, lambda p: (p.peak.fwhm_r, p.fwhm_r_err)))
+    nus = []
+    for j, (what, fits, get) in enumerate(panels):
+        axj = ax[j // 2, j % 2]
         ys = []
         for k, name in enumerate(("dn_max", "dsig_max")):
-            ps = [lr.peaks[name] for lr in dr.Ls]
-            y = [p.peak.height if what == "peak height" else p.peak.fwhm for p in ps]
-            e = [p.height_err if what == "peak height" else p.fwhm_err for p in ps]
+            y, e = zip(*(get(lr.peaks[name]) for lr in dr.Ls), strict=True)
             ys += y
-            ax[0, j].errorbar(N, y, yerr=e, marker="os"[k], ls="none", capsize=2, label=_LABEL[name])
-            f = fits[name]
-            if f.ok:
+            axj.errorbar(N, y, yerr=e, marker="os"[k], ls="none", capsize=2, label=_LABEL[name])
+            f = fits.get(name)
+            if f is not None and f.ok:
                 nn = np.geomspace(N.min(), N.max(), 50)
                 s, ds = f.params["s"], f.errors["s"]
-                lab = f"fit N^({s:.3f} ± {ds:.3f})"
-                ax[0, j].plot(nn, f.params["A"] * nn**s, f"C{k}-", lw=0.8, label=lab)
-        _log_axes(ax[0, j], N, ys)
-        ax[0, j].set_xlabel(f"N = L^{dr.dim}")
-        ax[0, j].set_ylabel(what + r" of $\chi_{dis}$")
-        ax[0, j].legend(fontsize=8)
-    fig.suptitle(f"D={dr.dim}: peak ~ N^a, FWHM ~ N^-c")
-    return _save(fig, out, f"peak_fwhm_D{dr.dim}.png")
+                axj.plot(nn, f.params["A"] * nn**s, f"C{k}-", lw=0.8, label=f"N^({s:.3f} ± {ds:.3f})")
+                if j > 0 and s < 0:  # a width: the nu = 1/(D c) it gives, c = -s
+                    nus.append(f"{name:8s} {what.split(' =')[0]:9s}: nu = {-1.0 / (D * s):.3f} ± "
+                               f"{ds / (D * s * s):.3f}")
+        _log_axes(axj, N, ys)
+        axj.set_xlabel(f"N = L^{D}")
+        axj.set_title(what + r" of $\chi_{dis}$", fontsize=9)
+        axj.legend(fontsize=7)
+    ax[1, 1].axis("off")
+    ax[1, 1].text(0.02, 0.95, "nu = 1/(D c), FWHM ~ N^-c\n(reported: the FWHM in r)\n\n" + "\n".join(nus),
+                  transform=ax[1, 1].transAxes, va="top", fontsize=8, family="monospace")
+    fig.suptitle(f"D={D}: peak ~ N^a, FWHM ~ N^-c")
+    return _save(fig, out, f"peak_fwhm_D{D}.png")
 
 
 def fig_collapse(a: Analysis, dr: DimResult, out: Path, name: str = "dn_max") -> str | None:
@@ -156,6 +165,9 @@ def fig_rc_ro(a: Analysis, dr: DimResult, out: Path, name: str = "dn_max") -> st
     dxc = np.array([lr.peaks[name].x_c_err for lr in dr.Ls])
     xo = np.array([lr.crossing.x_o for lr in dr.Ls])
     dxo = np.array([lr.crossing.err for lr in dr.Ls])
+    ups = [lr.crossing_upward for lr in dr.Ls]
+    xw = np.array([u.x_o if u is not None else np.nan for u in ups])
+    dxw = np.array([u.err if u is not None else np.nan for u in ups])
     xs = np.array([lr.onset.x_o for lr in dr.Ls])
     xu = np.array([lr.onset.x_upper for lr in dr.Ls])
     if not (np.isfinite(xc).any() or np.isfinite(xo).any() or np.isfinite(xs).any()):
@@ -164,7 +176,11 @@ def fig_rc_ro(a: Analysis, dr: DimResult, out: Path, name: str = "dn_max") -> st
     c = a.control
     ax[0, 0].errorbar(N, xc, yerr=dxc, marker="o", ls="none", capsize=3, label=f"{c}_c(L) (peak of chi_dis)")
     ax[0, 0].errorbar(N, xo, yerr=np.where(np.isfinite(dxo), dxo, 0.0), marker="s", ls="none", capsize=3,
-                      label=f"{c}_o(L) (zero of the overshoot, bootstrap error)")
+                      label=f"{c}_o(L) (overshoot appears, from large {c}; bootstrap error)")
+    if np.isfinite(xw).any():
+        ax[0, 0].errorbar(N * 0.96, xw, yerr=np.where(np.isfinite(dxw), dxw, 0.0), marker="D", ms=4,
+                          ls="none", capsize=2, mfc="none",
+                          label=f"first zero of the overshoot from small {c}")
     up = np.where(np.isfinite(xu), xu - xs, 0.0)
     ax[0, 0].errorbar(N * 1.04, xs, yerr=[np.zeros_like(up), up], marker="v", ms=4, ls="none", capsize=2,
                       color="0.5", label=f"significance bracket (largest {c} with O > z SE, next {c})")

@@ -56,10 +56,15 @@ def markdown(s: dict[str, Any]) -> str:
         "  collapse exponents the standard deviation over bootstrap replicates (resampling the samples of",
         "  each point).",
         f"- x_c(L) ({x}_c): vertex of a local parabola fit to the points within 80% of the chi_dis maximum;",
-        "  FWHM from linearly interpolated half-maximum crossings (— with a reason if not bracketed).",
+        "  FWHM from linearly interpolated half-maximum crossings x_left, x_right (— with a reason if not",
+        f"  bracketed), in {x} and in the paper's r = ({x} - {x}_c(L))/{x}:",
+        f"  FWHM_r = {x}_c (1/x_left - 1/x_right). Beside x_c(L): the grid {x} of the largest chi_dis",
+        f"  (argmax) and the {x}_c(L) of the collapse with x_c(L) adjusted per size.",
         "  Bootstrap replicates whose own peak is not bracketed (or has no FWHM) are counted and kept,",
         "  censored at the scan's end (which widens the error); a peak with more than 5% of them is flagged.",
         "- peak ~ N^a and FWHM ~ N^-c with N = L^D, so (paper, in L) gammabar/nu = D a and 1/nu = D c.",
+        f"  The reported nu is that of the FWHM in r (the paper's ansatz); the FWHM in {x} ~ {x}_c(L) FWHM_r",
+        f"  also carries the drift of {x}_c(L), and its nu is shown beside it.",
         f"- x_c(N) = {x}_c,inf - A N^-b (weighted least squares); N^-b = L^-(D b), so also nu = 1/(D b).",
         f"- Collapse: with {x}_c(L) fixed at the peak positions, and (the paper's way) with {x}_c(L)",
         "  adjusted per size together with the exponents.",
@@ -91,7 +96,10 @@ def markdown(s: dict[str, Any]) -> str:
     rows = []
     for r in s["per_L"]:
         parts = (("peak", r["dn_max_reason"]), ("peak errors", r["dn_max_peak_flag"]),
-                 (f"{x}_o", r["x_o_reason"]), (f"{x}_o significance", r["x_o_signif_reason"]),
+                 (f"{x}_o", r["x_o_reason"]), (f"{x}_o", r["x_o_note"]),
+                 (f"{x}_o from small {x}", r["x_o_upward_reason"]),
+                 (f"{x}_o from small {x}", r["x_o_upward_note"]),
+                 (f"{x}_o significance", r["x_o_signif_reason"]),
                  ("dsig_max", "from stopped samples (up to the stop)" if r.get("dsig_max_stopped") else ""))
         why = "; ".join(f"{w}: {t}" for w, t in parts if t)
         unb = r["dn_max_unbracketed_fraction"]
@@ -104,30 +112,48 @@ def markdown(s: dict[str, Any]) -> str:
                 _f(unb, 2) if unb is not None else "—",
                 _pm(r["dn_max_peak"], r["dn_max_peak_err"]),
                 _pm(r["dn_max_fwhm"], r["dn_max_fwhm_err"]),
+                _pm(r["dn_max_fwhm_r"], r["dn_max_fwhm_r_err"]),
                 _pm(r["dsig_max_x_c"], r["dsig_max_x_c_err"]),
                 _pm(r["x_o"], r["x_o_err"]),
+                _pm(r["x_o_upward"], r["x_o_upward_err"]),
                 "[" + _f(r["x_o_signif"]) + ", " + _f(r["x_o_signif_upper"]) + "]",
                 why,
             ]
         )
     L += _table(
-        ["D", "L", "N", f"{x}_c (dn_max)", "unbracketed", "peak", "FWHM", f"{x}_c (dsig_max)",
-         f"{x}_o (zero of O)", "significance bracket", "remarks"], rows
+        ["D", "L", "N", f"{x}_c (dn_max)", "unbracketed", "peak", f"FWHM in {x}", "FWHM in r",
+         f"{x}_c (dsig_max)", f"{x}_o (from large {x})", f"zero of O from small {x}", "significance bracket",
+         "remarks"], rows
     ) + [""]
+    L += [f"## Per L: {x}_c(L) three ways", "",
+          f"The grid {x} of the largest chi_dis, the vertex of the local parabola (the {x}_c above) and the "
+          f"{x}_c(L) fitted with the exponents in the collapse with {x}_c(L) adjusted per size (— where that "
+          "collapse was not done). Which one a published 'apparent critical point' is, its text has to say.",
+          ""]
+    rows = []
+    for r in s["per_L"]:
+        for name in ("dn_max", "dsig_max"):
+            rows.append([str(r["D"]), str(r["L"]), name,
+                         _pm(r[f"{name}_x_argmax"], r[f"{name}_x_argmax_err"]),
+                         _pm(r[f"{name}_x_c"], r[f"{name}_x_c_err"]),
+                         _pm(r[f"{name}_x_c_adjusted"], r[f"{name}_x_c_adjusted_err"])])
+    head = ["D", "L", "X", f"argmax on the {x} grid", "parabola vertex", "collapse-adjusted"]
+    L += _table(head, rows) + [""]
     L += ["## Exponents across L", ""]
     rows = []
     for dkey, per in s["exponents"].items():
         for name, e in per.items():
             pf, ff, rc, col = e["peak_fit"], e["fwhm_fit"], e["x_c_fit"], e["collapse"]
-            cf = e["collapse_adjusted_x_c"]
+            cf, fr = e["collapse_adjusted_x_c"], e["fwhm_r_fit"]
             rows.append(
                 [
                     dkey,
                     name,
                     _pm(pf["a"], pf["a_err"]),
                     _pm(pf["gammabar_over_nu"], pf["gammabar_over_nu_err"]),
-                    _pm(ff["c"], ff["c_err"]),
-                    _pm(ff["nu"], ff["nu_err"]),
+                    _pm(fr.get("c"), fr.get("c_err")),
+                    _pm(fr.get("nu"), fr.get("nu_err")),
+                    _pm(ff["c"], ff["c_err"]) + ", nu = " + _pm(ff["nu"], ff["nu_err"]),
                     _pm(col["a"], col["a_err"]) + " / " + _pm(col["c"], col["c_err"]),
                     _pm(cf.get("a"), cf.get("a_err")) + " / " + _pm(cf.get("c"), cf.get("c_err"))
                     + ", nu = " + _pm(cf.get("nu"), cf.get("nu_err")),
@@ -135,7 +161,8 @@ def markdown(s: dict[str, Any]) -> str:
                     + ", nu = 1/(D b) = " + _pm(rc["nu"], rc["nu_err"]),
                     "; ".join(
                         f"{what}: {t}"
-                        for what, t in (("peak fit", pf["reason"]), ("FWHM fit", ff["reason"]),
+                        for what, t in (("peak fit", pf["reason"]), ("FWHM in r fit", fr.get("reason", "")),
+                                        (f"FWHM in {x} fit", ff["reason"]),
                                         ("collapse", col["reason"]),
                                         ("adjusted collapse", cf.get("reason", "")),
                                         ("adjusted collapse", cf.get("note", "")),
@@ -151,8 +178,9 @@ def markdown(s: dict[str, Any]) -> str:
             "X",
             "a (peak ~ N^a)",
             "gammabar/nu",
-            "c (FWHM ~ N^-c)",
-            "nu",
+            "c (FWHM in r ~ N^-c)",
+            "nu = 1/(D c)",
+            f"FWHM in {x}: c, nu",
             "collapse a / c",
             f"collapse with {x}_c(L) adjusted: a / c",
             f"{x}_c,inf, b",

@@ -3,6 +3,7 @@
 Rules, on the points (x_j, chi_j) sorted by x:
 
     j*      = argmax_j chi_j; the peak is bracketed only if 0 < j* < last (else x_c = NaN, with a reason)
+    x_argmax = x_{j*}, the grid point with the largest chi (defined bracketed or not)
     window  = the contiguous run of points around j* with chi_j >= PEAK_WINDOW * chi_j*, widened to at
               least j*-1..j*+1
     x_c     = vertex of the least-squares parabola through the window's points (weights 1/err^2 when
@@ -12,20 +13,29 @@ Rules, on the points (x_j, chi_j) sorted by x:
     FWHM    = x_right - x_left, where x_left (x_right) is the linearly interpolated crossing of
               height / 2 between the first point below height/2 left (right) of j* and its neighbour
               towards the peak; NaN, with a reason, if chi never falls below height/2 on that side.
+    FWHM_r  = r(x_right) - r(x_left) = x_c (1/x_left - 1/x_right),  r = (x - x_c) / x
+              the width in the paper's scaling variable r = (R - R_c(L)) / R, the r of the collapse
+              (scaling.py). The ansatz chi_dis = L^(gammabar/nu) Psi(r L^(1/nu)) makes FWHM_r vanish as
+              L^(-1/nu) exactly, whereas FWHM (in x) ~ x_c(L) FWHM_r also carries the drift of x_c(L).
+              For x = 1/M the same formula holds in x: r = (1/M - 1/M_c) / (1/M) = 1 - M / M_c. NaN, with
+              a reason, where x_left <= 0 (r is undefined there).
 Errors: standard deviation (ddof=1) of the same quantities over the bootstrap replicates of chi.
 A replicate whose own peak is not bracketed (its maximum at an end of the scan) or whose chi does not fall
 below half maximum on a side has no x_c (no FWHM). Dropping those replicates biases the errors low: they
 are the ones whose peak moved farthest. So they are counted (fractions `unbracketed`, `fwhm_undefined`)
 and kept, censored at the scan: x_c at the end x where that replicate's maximum sits, a missing
 half-maximum crossing at the end x of that side, which widens the error (a lower bound of the true
-spread). The errors over bracketed replicates only are kept as x_c_err_bracketed, fwhm_err_bracketed.
+spread). FWHM_r of a replicate uses that replicate's own x_c and crossings (censored likewise); a
+replicate without a bracketed peak has no x_c, so no FWHM_r, and is left out of both widths' errors.
+The errors over bracketed replicates only are kept as x_c_err_bracketed, fwhm_err_bracketed,
+fwhm_r_err_bracketed. x_argmax's error is the spread of the replicates' grid argmax (never censored).
 A peak whose fraction exceeds PEAK_FLAG_FRACTION is flagged in `flag`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,6 +51,8 @@ class Peak:
     x_left: float
     x_right: float
     reason: str  # empty when everything is defined
+    fwhm_r: float = float("nan")  # x_c (1/x_left - 1/x_right): the width in r = (x - x_c) / x
+    x_argmax: float = float("nan")  # the scanned x with the largest chi
 
 
 def parabola_vertex(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
@@ -100,11 +112,13 @@ def find_peak(x: np.ndarray, y: np.ndarray, err: np.ndarray | None = None) -> Pe
     x, y, w = x[ok], y[ok], w[ok]
     nan = float("nan")
     if x.size < 3:
-        return Peak(nan, nan, nan, nan, nan, f"only {x.size} point(s) with a chi_dis value, need 3")
+        xa = float(x[int(np.argmax(y))]) if x.size else nan
+        return Peak(nan, nan, nan, nan, nan, f"only {x.size} point(s) with a chi_dis value, need 3", nan, xa)
     j = int(np.argmax(y))
     if j == 0 or j == x.size - 1:
         side = "smallest" if j == 0 else "largest"
-        return Peak(nan, float(y[j]), nan, nan, nan, f"maximum at the {side} x scanned: peak not bracketed")
+        return Peak(nan, float(y[j]), nan, nan, nan, f"maximum at the {side} x scanned: peak not bracketed",
+                    nan, float(x[j]))
     xc, h = _local_vertex(x, y, w, j)
     left = _crossing(x, y, j, h / 2.0, -1)
     right = _crossing(x, y, j, h / 2.0, +1)
@@ -113,7 +127,18 @@ def find_peak(x: np.ndarray, y: np.ndarray, err: np.ndarray | None = None) -> Pe
         reasons.append("chi_dis stays above half maximum on the small-x side")
     if math.isnan(right):
         reasons.append("chi_dis stays above half maximum on the large-x side")
-    return Peak(xc, h, right - left, left, right, "; ".join(reasons))
+    fwhm_r = width_in_r(xc, left, right)
+    if left <= 0:
+        reasons.append("the half-maximum crossing lies at x <= 0: no FWHM in r = (x - x_c) / x")
+    return Peak(xc, h, right - left, left, right, "; ".join(reasons), fwhm_r, float(x[j]))
+
+
+def width_in_r(x_c: float, x_left: float, x_right: float) -> float:
+    """FWHM_r = r(x_right) - r(x_left) = x_c (1/x_left - 1/x_right), r = (x - x_c) / x; NaN unless
+    0 < x_left (r is not defined at x = 0) and every argument is finite."""
+    if not (math.isfinite(x_c) and math.isfinite(x_left) and math.isfinite(x_right) and x_left > 0):
+        return float("nan")
+    return x_c * (1.0 / x_left - 1.0 / x_right)
 
 
 @dataclass
@@ -130,6 +155,10 @@ class PeakStats:
     x_c_err_bracketed: float = float("nan")  # the error over bracketed replicates only (biased low)
     fwhm_err_bracketed: float = float("nan")
     flag: str = ""  # set when a censored fraction exceeds PEAK_FLAG_FRACTION
+    fwhm_r_err: float = float("nan")  # as fwhm_err, each replicate with its own x_c and crossings
+    boot_fwhm_r: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (B,) NaN where undefined
+    fwhm_r_err_bracketed: float = float("nan")
+    x_argmax_err: float = float("nan")  # spread of the replicates' grid argmax
 
 
 def _std(v: np.ndarray) -> float:
@@ -147,10 +176,13 @@ def peak_with_errors(x: np.ndarray, chi: np.ndarray, chi_boot: np.ndarray,
     bx = np.array([r.x_c for r in reps])
     bh = np.array([r.height for r in reps])
     bf = np.array([r.fwhm for r in reps])
+    br = np.array([r.fwhm_r for r in reps])
+    ba = np.array([r.x_argmax for r in reps])
     if B == 0 or not math.isfinite(p.x_c):
-        return PeakStats(p, _std(bx), _std(bh), _std(bf), bx, bh, bf)
+        return PeakStats(p, _std(bx), _std(bh), _std(bf), bx, bh, bf, fwhm_r_err=_std(br), boot_fwhm_r=br,
+                         fwhm_r_err_bracketed=_std(br), x_argmax_err=_std(ba))
     xs = np.asarray(x, dtype=np.float64)
-    cx, cf = bx.copy(), bf.copy()
+    cx, cf, cr = bx.copy(), bf.copy(), br.copy()
     for b, r in enumerate(reps):
         ok = np.isfinite(chi_boot[b]) & np.isfinite(xs)
         if not ok.any():
@@ -162,6 +194,7 @@ def peak_with_errors(x: np.ndarray, chi: np.ndarray, chi_boot: np.ndarray,
             left = r.x_left if math.isfinite(r.x_left) else float(xv[0])
             right = r.x_right if math.isfinite(r.x_right) else float(xv[-1])
             cf[b] = right - left
+            cr[b] = width_in_r(r.x_c, left, right)
     unb = float(np.mean(~np.isfinite(bx)))
     fund = float(np.mean(~np.isfinite(bf)))
     flags = []
@@ -171,4 +204,4 @@ def peak_with_errors(x: np.ndarray, chi: np.ndarray, chi_boot: np.ndarray,
     if fund > PEAK_FLAG_FRACTION:
         flags.append(f"{100 * fund:.0f}% of bootstrap replicates have no FWHM (censored at the scan's end)")
     return PeakStats(p, _std(cx), _std(bh), _std(cf), bx, bh, bf, unb, fund, _std(bx), _std(bf),
-                     "; ".join(flags) if flags else "")
+                     "; ".join(flags) if flags else "", _std(cr), br, _std(br), _std(ba))

@@ -15,6 +15,7 @@ from .overshoot import (
     Overshoot,
     OvershootOnset,
     onset_crossing,
+    onset_from_above,
     overshoot,
     overshoot_onset,
     overshoot_replicates,
@@ -67,8 +68,9 @@ class LResult:
     peaks: dict[str, PeakStats] = field(repr=False)
     overshoots: list[Overshoot] = field(repr=False)
     onset: OvershootOnset = field(repr=False)  # the significance bracket
-    crossing: OnsetCrossing = field(repr=False)  # R_o(L): the zero crossing of O(x), bootstrap error
+    crossing: OnsetCrossing = field(repr=False)  # R_o(L), the paper's: scanning down from the largest x
     peak_cost: PeakCost | None = field(default=None, repr=False)
+    crossing_upward: OnsetCrossing | None = field(default=None, repr=False)  # first zero of O from small x
 
 
 @dataclass
@@ -82,6 +84,7 @@ class DimResult:
     rc_fit: dict[str, Fit] = field(repr=False)
     collapse: dict[str, Collapse] = field(repr=False)
     collapse_free: dict[str, Collapse] = field(default_factory=dict, repr=False)  # x_c(L) adjusted
+    fwhm_r_fit: dict[str, Fit] = field(default_factory=dict, repr=False)  # FWHM in r: the reported nu
 
 
 @dataclass
@@ -115,17 +118,21 @@ def _per_L(c: Campaign, points: list[Point], opt: Options) -> LResult:
     reps = [overshoot_replicates(c.sigma[p.rows], nb, bootstrap_rng(
         opt.seed, p.dim, p.L, variants.seed_value(c.variant, p.R, p.M), purpose=2), opt.plateau_fraction)
         for p, _ in judged]
-    crossing = onset_crossing(np.array([p.x for p, _ in judged]), np.array([o.size for _, o in judged]),
-                              np.stack(reps, axis=1) if reps else np.zeros((0, 0)))
+    xj, amp = np.array([p.x for p, _ in judged]), np.array([o.size for _, o in judged])
+    amp_boot = np.stack(reps, axis=1) if reps else np.zeros((0, 0))
+    all_x = np.array([p.x for p in points])
+    crossing = onset_from_above(xj, amp, np.array([o.se for _, o in judged]), amp_boot, opt.overshoot_z,
+                                all_x)
+    upward = onset_crossing(xj, amp, amp_boot, all_x)
     n_stopped = sum(p.stopped for p in points)
     if n_stopped:  # the scanned range of the overshoot is that of the full-curve points only: say so
         where = (f" (judged on the {len(judged)} point(s) with full curves; {n_stopped} with stopped samples "
                  "have no overshoot)")
-        crossing.reason += where if crossing.reason else ""
-        onset.reason += where if onset.reason else ""
+        for r in (crossing, upward, onset):
+            r.reason += where if r.reason else ""
     pc = peak_cost(c, points, opt.target_error, opt.target_rc_error, min(opt.bootstrap, COST_BOOT_MAX),
                    opt.seed)
-    return LResult(p0.dim, p0.L, p0.N, points, peaks, ovs, onset, crossing, pc)
+    return LResult(p0.dim, p0.L, p0.N, points, peaks, ovs, onset, crossing, pc, upward)
 
 
 def _boot_curves(Ls: list[LResult], name: str, nboot: int) -> list[list[Curve]]:
@@ -149,7 +156,7 @@ def _boot_curves(Ls: list[LResult], name: str, nboot: int) -> list[list[Curve]]:
 
 def _per_dim(Ls: list[LResult], opt: Options) -> DimResult:
     N = np.array([lr.N for lr in Ls], dtype=float)
-    peak_fit, fwhm_fit, rcf, col, colf = {}, {}, {}, {}, {}
+    peak_fit, fwhm_fit, fwhm_r_fit, rcf, col, colf = {}, {}, {}, {}, {}, {}
     for name in OBSERVABLES:
         pk = [lr.peaks[name] for lr in Ls]
         height, height_err = np.array([p.peak.height for p in pk]), np.array([p.height_err for p in pk])
@@ -158,6 +165,8 @@ def _per_dim(Ls: list[LResult], opt: Options) -> DimResult:
         peak_fit[name] = powerlaw_fit(N, height, height_err)
         fwhm, fwhm_err = np.array([p.peak.fwhm for p in pk]), np.array([p.fwhm_err for p in pk])
         fwhm_fit[name] = powerlaw_fit(N, fwhm, fwhm_err)
+        fwhm_r_fit[name] = powerlaw_fit(N, np.array([p.peak.fwhm_r for p in pk]),
+                                        np.array([p.fwhm_r_err for p in pk]))
         rcf[name] = rc_fit(N, np.array([p.peak.x_c for p in pk]), np.array([p.x_c_err for p in pk]))
         curves = []
         for lr in Ls:
@@ -165,12 +174,14 @@ def _per_dim(Ls: list[LResult], opt: Options) -> DimResult:
             curves.append(Curve(lr.N, np.array([p.x for p in pts]), np.array([p.obs[name].chi for p in pts]),
                                 np.array([p.obs[name].chi_err for p in pts]), lr.peaks[name].peak.x_c,
                                 lr.peaks[name].x_c_err))
-        start = (peak_fit[name].params["s"], -fwhm_fit[name].params["s"])
+        # The collapse scales r, so its c starts from the width in r (in x where that fit failed).
+        width = fwhm_r_fit[name] if fwhm_r_fit[name].ok else fwhm_fit[name]
+        start = (peak_fit[name].params["s"], -width.params["s"])
         nboot = min(opt.bootstrap, COLLAPSE_BOOT_MAX)
         boot = _boot_curves(Ls, name, nboot)
         col[name] = collapse(curves, start, boot)
         colf[name] = collapse_free(curves, start, boot)
-    return DimResult(Ls[0].dim, Ls, peak_fit, fwhm_fit, rcf, col, colf)
+    return DimResult(Ls[0].dim, Ls, peak_fit, fwhm_fit, rcf, col, colf, fwhm_r_fit)
 
 
 def analyze(c: Campaign, opt: Options | None = None) -> Analysis:

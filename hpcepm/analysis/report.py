@@ -13,11 +13,15 @@ from pathlib import Path
 from typing import Any
 
 from .markdown import markdown
+from .overshoot import OnsetCrossing
 from .pipeline import Analysis, DimResult
 from .stats import OBSERVABLES
 
-SUMMARY_VERSION = 2  # 2: R_o is the overshoot zero crossing (the old rule is x_o_signif), nu from b,
-# the collapse with x_c(L) adjusted, censored peak errors, peak-error projections
+SUMMARY_VERSION = 3  # 2: R_o is the overshoot zero crossing (the old rule is x_o_signif), nu from b,
+# the collapse with x_c(L) adjusted, censored peak errors, peak-error projections. 3: x_o is R_o the
+# paper's way (scanning down from large x; version 2's x_o, from small x, is x_o_upward), the FWHM in r
+# (per_L *_fwhm_r, exponents fwhm_r_fit: the reported width exponent), x_c(L) three ways per L
+# (*_x_argmax, *_x_c, *_x_c_adjusted)
 
 
 def _num(v: Any) -> Any:
@@ -95,6 +99,16 @@ def curve_rows(a: Analysis) -> dict[str, Any]:
     }
 
 
+def _adjusted_x_c(dr: DimResult, name: str, N: int) -> tuple[float, float]:
+    """(x_c(L), its error) of the collapse with x_c(L) adjusted per size, NaN where L took no part."""
+    col = dr.collapse_free.get(name)
+    if col is not None:
+        for n, x, e in zip(col.N, col.x_c, col.x_c_err, strict=True):
+            if int(n) == N:
+                return float(x), float(e)
+    return float("nan"), float("nan")
+
+
 def L_rows(a: Analysis) -> list[dict[str, Any]]:
     rows = []
     for dr in a.dims:
@@ -109,14 +123,21 @@ def L_rows(a: Analysis) -> list[dict[str, Any]]:
             }
             for name in OBSERVABLES:
                 ps = lr.peaks[name]
+                adj, adj_err = _adjusted_x_c(dr, name, lr.N)
                 r.update(
                     {
+                        f"{name}_x_argmax": ps.peak.x_argmax,
+                        f"{name}_x_argmax_err": ps.x_argmax_err,
                         f"{name}_x_c": ps.peak.x_c,
                         f"{name}_x_c_err": ps.x_c_err,
+                        f"{name}_x_c_adjusted": adj,
+                        f"{name}_x_c_adjusted_err": adj_err,
                         f"{name}_peak": ps.peak.height,
                         f"{name}_peak_err": ps.height_err,
                         f"{name}_fwhm": ps.peak.fwhm,
                         f"{name}_fwhm_err": ps.fwhm_err,
+                        f"{name}_fwhm_r": ps.peak.fwhm_r,
+                        f"{name}_fwhm_r_err": ps.fwhm_r_err,
                         f"{name}_reason": ps.peak.reason,
                     }
                 )
@@ -126,29 +147,39 @@ def L_rows(a: Analysis) -> list[dict[str, Any]]:
                         f"{name}_unbracketed_fraction": ps.unbracketed,
                         f"{name}_fwhm_undefined_fraction": ps.fwhm_undefined,
                         f"{name}_fwhm_err_bracketed": ps.fwhm_err_bracketed,
+                        f"{name}_fwhm_r_err_bracketed": ps.fwhm_r_err_bracketed,
                         f"{name}_peak_flag": ps.flag,
                     }
                 )
-            cr = lr.crossing
-            r.update({"x_o": cr.x_o, "x_o_err": cr.err, "x_o_boot_undefined_fraction": cr.boot_undefined,
-                      "x_o_reason": cr.reason, "x_o_signif": lr.onset.x_o,
-                      "x_o_signif_upper": lr.onset.x_upper, "x_o_signif_reason": lr.onset.reason})
+            for tag, cr in (("x_o", lr.crossing), ("x_o_upward", lr.crossing_upward)):
+                cr = cr if cr is not None else OnsetCrossing(math.nan, math.nan, math.nan, "not computed")
+                r.update({tag: cr.x_o, f"{tag}_err": cr.err,
+                          f"{tag}_boot_undefined_fraction": cr.boot_undefined, f"{tag}_reason": cr.reason,
+                          f"{tag}_note": cr.note})
+            r.update({"x_o_signif": lr.onset.x_o, "x_o_signif_upper": lr.onset.x_upper,
+                      "x_o_signif_reason": lr.onset.reason})
             rows.append(r)
     return rows
+
+
+def _width_fit(D: int, f: Any) -> dict[str, Any]:
+    """A FWHM ~ N^-c fit in paper variables: nu = 1/(D c), err(nu) = err(c) / (D c^2)."""
+    c, dc = -f.params["s"], f.errors["s"]
+    nu, dnu = (1.0 / (D * c), dc / (D * c * c)) if math.isfinite(c) and c != 0 else (float("nan"),) * 2
+    return {"c": c, "c_err": dc, "A": f.params["A"], "chi2": f.chi2, "dof": f.dof, "n_L": f.n_points,
+            "nu": nu, "nu_err": dnu, "reason": f.reason}
 
 
 def _exponents(dr: DimResult, name: str) -> dict[str, Any]:
     D = dr.dim
     pf, ff, rc, col = dr.peak_fit[name], dr.fwhm_fit[name], dr.rc_fit[name], dr.collapse[name]
     a, da = pf.params["s"], pf.errors["s"]
-    c, dc = -ff.params["s"], ff.errors["s"]
 
     def nu(cv: float, dcv: float) -> tuple[float, float]:
         if not (math.isfinite(cv) and cv != 0):
             return float("nan"), float("nan")
         return 1.0 / (D * cv), dcv / (D * cv * cv)
 
-    nu_f, dnu_f = nu(c, dc)
     nu_c, dnu_c = nu(col.c, col.c_err)
     # x_c(N) = x_inf - A N^-b = x_inf - A L^(-D b): the shift exponent is 1/nu = D b. A b at its bound
     # is not measured (rc.note says so), and neither is the nu it would give.
@@ -166,17 +197,11 @@ def _exponents(dr: DimResult, name: str) -> dict[str, Any]:
             "gammabar_over_nu_err": D * da,
             "reason": pf.reason,
         },
-        "fwhm_fit": {
-            "c": c,
-            "c_err": dc,
-            "A": ff.params["A"],
-            "chi2": ff.chi2,
-            "dof": ff.dof,
-            "n_L": ff.n_points,
-            "nu": nu_f,
-            "nu_err": dnu_f,
-            "reason": ff.reason,
-        },
+        # The FWHM in x (R or 1/M): its nu also carries the drift of x_c(L) (peaks.py)
+        "fwhm_fit": _width_fit(D, ff),
+        # The FWHM in r = (x - x_c(L)) / x: the paper's width, its nu the reported width exponent
+        "fwhm_r_fit": (_width_fit(D, dr.fwhm_r_fit[name]) if name in dr.fwhm_r_fit
+                       else {"reason": "not computed"}),
         "x_c_fit": {
             "x_c_inf": rc.params["x_inf"],
             "x_c_inf_err": rc.errors["x_inf"],

@@ -4,6 +4,8 @@ Exponents (paper: chi_peak ~ L^(gammabar/nu), FWHM ~ L^(-1/nu)); with N = L^D:
 
     chi_peak ~ N^a      ->  gammabar/nu = D a
     FWHM     ~ N^(-c)   ->  1/nu = D c,   nu = 1 / (D c),   err(nu) = err(c) / (D c^2)
+             (the reported c is that of the FWHM in r = (x - x_c(L)) / x, peaks.py; the FWHM in x, which
+             also carries the drift of x_c(L), gives a second c reported beside it)
     x_c(N) = x_c_inf - A N^(-b)                         (R_c(N) = R_c_inf - a N^-b of docs/MODEL.md)
 
 Collapse: r = (x - x_c(L)) / x with x_c(L) the per-L peak position; scaled variables X = r N^c,
