@@ -235,3 +235,35 @@ def test_refine_real_small_run(tmp_path, capsys):
 def test_refine_flags_need_refine(bad, capsys):
     assert campaign_main([str(REPO / "jobs" / "smoke.yaml"), "--plan", bad, "1"]) == 2
     assert "belongs to --refine" in capsys.readouterr().err
+
+
+RT32 = """
+name: rt32
+variant: random_thresholds
+seed: 12
+gamma_max: 1.0
+dgamma: 0.02
+precision: float32
+output: rt32.h5
+ensembles:
+  - {dim: 2, L: [16, 32], R: 0.3, M: {start: 0.8, stop: 1.6, step: 0.1}, samples: 8}
+  - {dim: 2, L: [16, 32], R: 0.5, M: {start: 1.7, stop: 2.0, step: 0.1}, samples: 8}
+"""
+
+
+def test_refine_keeps_precision_and_each_ensembles_fixed_R(tmp_path, capsys):
+    """--refine of a float32 random-thresholds job whose two ensembles fix two R values: the refined job is
+    the same model (float32 kept), keeps every original task with its own R (the writer once gave every
+    member the first ensemble's R and refused its own output as 'lost tasks'), and a value it adds next to
+    an ensemble takes that ensemble's R."""
+    job = tmp_path / "rt32.yaml"
+    job.write_text(RT32)
+    _campaign(job, tmp_path)
+    out = tmp_path / "rt32-refined.yaml"
+    assert campaign_main([str(job), "--refine", str(tmp_path / "rt32.h5"), "--out", str(out)]) == 0, (
+        capsys.readouterr().err)
+    old, new = load_job(job), load_job(out)
+    assert new.precision == "float32" and new.model_hash() == old.model_hash()
+    assert {t.key_str for t in old.tasks()} <= {t.key_str for t in new.tasks()}
+    for t in new.tasks():
+        assert t.params.R == (0.3 if t.params.M < 1.65 else 0.5), t.key_str

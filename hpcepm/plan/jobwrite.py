@@ -11,19 +11,27 @@ import os
 from pathlib import Path
 
 
-def member_stop(job, dim: int, L: int, v: float) -> str:
-    """The stop rule of member (dim, L, v): its ensemble's, or for a value the job does not list (added by
-    --refine) that of the job's nearest value at the same (dim, L), else the job's default."""
+def member_ensemble(job, dim: int, L: int, v: float):
+    """The ensemble member (dim, L, v) belongs to: the one listing v, or for a value the job does not list
+    (added by --refine) the one with the job's nearest value at the same (dim, L); None if (dim, L) has
+    none. It gives the member's stop rule and, for random thresholds, its fixed R."""
     rt = job.variant == "random_thresholds"
-    near = [(abs(float(x) - v), e.stop) for e in job.ensembles if e.dim == dim and L in e.L
+    near = [(abs(float(x) - v), i) for i, e in enumerate(job.ensembles) if e.dim == dim and L in e.L
             for x in (e.M if rt else e.R)]
-    return min(near)[1] if near else job.stop
+    return job.ensembles[min(near)[1]] if near else None
+
+
+def member_stop(job, dim: int, L: int, v: float) -> str:
+    """The stop rule of member (dim, L, v): its ensemble's (member_ensemble), else the job's default."""
+    e = member_ensemble(job, dim, L, v)
+    return e.stop if e is not None else job.stop
 
 
 def job_yaml(job, members: dict[tuple[int, int, float], int], header: str, out_path: Path) -> str:
     """The YAML text of `job`'s model part with these members ((dim, L, value) -> samples), grouped by
-    (dim, samples, stop rule) into ensembles of explicit value lists, output relative to out_path's
-    directory; each member keeps its stop rule (member_stop)."""
+    (dim, L, samples, stop rule, fixed R of random thresholds) into ensembles of explicit value lists,
+    output relative to out_path's directory; each member keeps its ensemble's stop rule and R
+    (member_ensemble)."""
     import json
 
     rt = job.variant == "random_thresholds"
@@ -49,14 +57,18 @@ def job_yaml(job, members: dict[tuple[int, int, float], int], header: str, out_p
         lines.append(f"precision: {job.precision}")
     lines.append(f"stop: {job.stop}")
     lines.append("ensembles:")
-    groups: dict[tuple[int, int, int, str], list[float]] = {}
+    groups: dict[tuple[int, int, int, str, float], list[float]] = {}
     for (dim, L, v), n in members.items():
-        groups.setdefault((dim, L, n, member_stop(job, dim, L, float(v))), []).append(v)
-    for (dim, L, n, stop), vals in sorted(groups.items()):
+        e = member_ensemble(job, dim, L, float(v))
+        stop = e.stop if e is not None else job.stop
+        # random thresholds: each ensemble has its own fixed R, which a member keeps
+        R = float((e if e is not None else job.ensembles[0]).R[0]) if rt else 0.0
+        groups.setdefault((dim, L, n, stop, R), []).append(v)
+    for (dim, L, n, stop, R), vals in sorted(groups.items()):
         lines.append(f"  - dim: {dim}")
         lines.append(f"    L: {L}")
         if rt:
-            lines.append(f"    R: {job.ensembles[0].R[0]!r}")
+            lines.append(f"    R: {R!r}")
         lines.append(f"    {vname}: [{', '.join(repr(float(v)) for v in sorted(vals))}]")
         lines.append(f"    samples: {n}")
         if stop != job.stop:
