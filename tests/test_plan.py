@@ -18,7 +18,7 @@ from hpcepm.job.jobfile import load_job, parse_job
 from hpcepm.model.engine import Simulation
 from hpcepm.model.sample import SampleParams
 from hpcepm.plan import memory
-from hpcepm.plan.calibrate import PACKAGED, points_from_results
+from hpcepm.plan.calibrate import PACKAGED, load_model, points_from_results
 from hpcepm.plan.costmodel import CostModel, MachineFit, build
 from hpcepm.plan.counts import COUNTS, Point, fit_count
 from hpcepm.plan.slurm import (
@@ -436,9 +436,12 @@ def test_calibrate_here_small(tmp_path):
         samples=2,
         unit_shapes={2: (16, 32, 64), 3: (8, 12, 16)},
         slowdown_shapes={2: (64,)},
+        precision_shapes={2: (32, 64)},
         log=None,
     )
     m = CostModel.load(path)
+    tab = m.precision["float32"]["2"]  # the float32 speed ratio is measured and saved
+    assert tab["L"] == [32, 64] and all(0.2 < f < 3 for f in tab["factor"]) and len(tab["rel_se"]) == 2
     assert m.meta["baseline_rss"] > 50 * 2**20 and m.slowdown["procs"] >= 1
     pr = m.predict(2, 64, 0.4, 2.0)
     meas = np.mean([p.t for p in m.points if p.L == 64 and p.dim == 2 and p.gamma == 2.0
@@ -492,3 +495,31 @@ def test_unit_timer_runs_the_engines_sparse_kernel(dim, L):
             nu_ref += b.prop.apply_sparse(ref, b.pool[r % POOL], b.d, k, th, 0.0, unstable)
         assert np.array_equal(b.s, ref)
         assert nu == nu_ref > 0
+
+
+def test_precision_factor_prices_float32(tmp_path):
+    """t(float32) = p(D, L) t(float64), p linear in ln N between measured L and clamped outside, its
+    relative error added in quadrature; without a table float64's time with a note. The planner prices and
+    sizes a float32 job with it (memory: 4-byte fields)."""
+    model, _ = load_model()
+    model.precision = {"float32": {"2": {"L": [64, 256], "factor": [0.9, 0.6], "rel_se": [0.02, 0.05]}}}
+    f64 = model.predict(2, 128, 0.3, 2.0)
+    f32 = model.predict(2, 128, 0.3, 2.0, precision="float32")
+    assert math.isclose(f32.seconds / f64.seconds, 0.75, rel_tol=1e-12)  # halfway in ln N
+    assert math.isclose(f32.rel_sigma**2 - f64.rel_sigma**2, 0.035**2, rel_tol=1e-9)  # interpolated too
+    assert math.isclose(model.predict(2, 1024, 0.3, 2.0, precision="float32").seconds
+                        / model.predict(2, 1024, 0.3, 2.0).seconds, 0.6, rel_tol=1e-12)
+    f32_3d = model.predict(3, 16, 0.3, 2.0, precision="float32")
+    assert f32_3d.seconds == model.predict(3, 16, 0.3, 2.0).seconds
+    assert any("no float32 timing" in n for n in f32_3d.notes)
+    # the planner: same job in both precisions
+    from hpcepm.plan.planner import plan_job
+
+    text = ("name: p\nseed: 1\nprecision: {p}\noutput: p.h5\n"
+            "ensembles:\n  - {{dim: 2, L: 128, R: 0.3, samples: 4}}\n")
+    plans = {p: plan_job(parse_job(text.format(p=p), tmp_path), model, "test")
+             for p in ("float64", "float32")}
+    r64, r32 = plans["float64"].rows[0], plans["float32"].rows[0]
+    assert math.isclose(r32.sec / r64.sec, 0.75, rel_tol=1e-9)
+    assert r64.mem_worker - r32.mem_worker >= 4 * 2 * 128**2  # s and th in 4 bytes instead of 8
+    assert r64.ckpt_bytes - r32.ckpt_bytes == 4 * 2 * 128**2

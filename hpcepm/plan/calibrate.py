@@ -20,6 +20,7 @@ that one run gives the counts at every gamma_max up to its own.
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import time
@@ -38,6 +39,8 @@ CALIBRATION_SEED = 20240601
 PROFILE_GAMMAS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0)
 ENGINE_SHAPES = {2: (32, 64, 128, 256), 3: (8, 12, 16, 24, 32)}
 ENGINE_X = (0.1, 0.2, 0.3, 0.4, 0.55, 0.7)
+PRECISION_SHAPES = {2: (64, 128, 256, 512), 3: (16, 24, 32, 48)}
+PRECISION_X, PRECISION_GAMMA = 0.3, 0.6  # near the peak, through the yield: sparse and FFT steps both
 UNIT_SHAPES = {
     2: (16, 32, 64, 128, 256, 512, 1024, 2048, 4096),
     3: (8, 12, 16, 24, 32, 48, 64, 80, 96, 104, 128, 164),
@@ -87,7 +90,8 @@ def extend(base: CostModel, pts: list[Point]) -> CostModel:
     keep = [p for p in base.points]
     meta = dict(base.meta)
     meta["extended_with"] = sorted({p.source for p in pts})
-    return build(keep + pts, base.units, base.slowdown, meta, machine_prior=base.machine)
+    return build(keep + pts, base.units, base.slowdown, meta, machine_prior=base.machine,
+                 precision=base.precision)
 
 
 # ------------------------------------------------------------------------------------------ result files
@@ -210,6 +214,7 @@ def profile_run(
     variant: str = "standard",
     threads: int = 1,
     stop: str = "gamma_max",
+    precision: str = "float64",
 ) -> list[dict[str, Any]]:
     """One engine sample advanced through `gammas`: cumulative counters, events of sparse steps
     (SparseEventProbe) and CPU/wall seconds at each. With stop dn_final the sample may end before a strain
@@ -228,6 +233,7 @@ def profile_run(
         dgamma=min(0.01, min(gammas)),
         threads=threads,
         stop=stop,
+        precision=precision,
     )
     seed = np.random.SeedSequence(CALIBRATION_SEED, spawn_key=(dim, L, int(round(x * 1e9)), sample))
     sim = Simulation(params, seed)
@@ -364,6 +370,7 @@ def calibrate_here(
     slowdown_shapes=SLOWDOWN_SHAPES,
     threads: Sequence[int] = (1,),
     passes: int = 2,
+    precision_shapes: dict[int, Sequence[int]] = PRECISION_SHAPES,
     log: Callable[[str], None] | None = print,
 ) -> tuple[CostModel, Path]:
     """Measure everything on this machine (module docstring), save it to `out` (default: the user
@@ -381,13 +388,14 @@ def calibrate_here(
         )
     slow = slowdown([(d, L) for d, Ls in slowdown_shapes.items() for L in Ls], log=log)
     pts = engine_points(engine_shapes, xs, samples, log=log)
+    prec = measure_precision(precision_shapes, samples=max(2, samples), log=log)
     meta["baseline_rss"] = baseline_rss()
     meta["calibration_s"] = round(time.perf_counter() - t0, 1)
     try:
         meta["loadavg_after"] = open("/proc/loadavg").read().split()[:3]
     except OSError:
         pass
-    model = build(pts, units, slow, meta)
+    model = build(pts, units, slow, meta, precision=prec)
     path = Path(out) if out is not None else user_calibration_path()
     model.save(path)
     if log:
@@ -421,7 +429,61 @@ def remeasure_stops(path: str | Path, samples: int = 8, rules: Sequence[str] = (
         p.source = tag
     meta = dict(old.meta)
     meta["stops_measured"] = machine_meta() | {"samples": samples, "rules": list(rules)}
-    model = build(keep + pts, old.units, old.slowdown, meta)
+    model = build(keep + pts, old.units, old.slowdown, meta, precision=old.precision)
+    model.save(path)
+    return model
+
+
+def measure_precision(
+    shapes: dict[int, Sequence[int]] = PRECISION_SHAPES,
+    x: float = PRECISION_X,
+    gamma: float = PRECISION_GAMMA,
+    samples: int = 3,
+    precisions: Sequence[str] = ("float32",),
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """The `precision` table of CostModel (costmodel's docstring): per (D, L), `samples` seeds run to
+    `gamma` in float64 and in each other precision, alternately (so that a drift of the machine's speed
+    enters both), after one untimed run per shape and precision that builds kernel, FFT plan and caches;
+    factor = sum of the other's CPU seconds / sum of float64's, rel_se = the standard error of the
+    per-seed ratios relative to their mean."""
+    table: dict[str, Any] = {pr: {} for pr in precisions}
+    for dim, Ls in sorted(shapes.items()):
+        for pr in precisions:
+            table[pr][str(dim)] = {"L": [], "factor": [], "rel_se": []}
+        for L in sorted(Ls):
+            for pr in ("float64", *precisions):
+                profile_run(dim, L, x, 10**6, (min(0.05, gamma),), precision=pr)
+            t = {pr: [] for pr in ("float64", *precisions)}
+            for s in range(samples):
+                for pr in t:
+                    t[pr].append(profile_run(dim, L, x, s, (gamma,), precision=pr)[-1]["cpu"])
+            for pr in precisions:
+                ratios = np.array(t[pr]) / np.array(t["float64"])
+                row = table[pr][str(dim)]
+                row["L"].append(L)
+                row["factor"].append(float(np.sum(t[pr]) / np.sum(t["float64"])))
+                se = float(ratios.std(ddof=1) / math.sqrt(samples) / ratios.mean()) if samples > 1 else 0.1
+                row["rel_se"].append(se)
+                if log:
+                    log(f"precision D={dim} L={L}: {pr} / float64 = {row['factor'][-1]:.3f} (+- {se:.3f}), "
+                        f"float64 {np.mean(t['float64']):.3g} s per sample")
+    return table
+
+
+def remeasure_precision(path: str | Path, samples: int = 3, log: Callable[[str], None] | None = print
+                        ) -> CostModel:
+    """Measure the precision table again (measure_precision), keeping everything else of the calibration
+    at `path`. Saved over `path`."""
+    from ..model.engine import warm_up
+
+    warm_up()
+    old = CostModel.load(path)
+    meta = dict(old.meta)
+    meta["precision_measured"] = machine_meta() | {"samples": samples, "x": PRECISION_X,
+                                                   "gamma": PRECISION_GAMMA}
+    table = measure_precision(samples=samples, log=log)
+    model = build(old.points, old.units, old.slowdown, meta, precision=table)
     model.save(path)
     return model
 
@@ -453,7 +515,7 @@ def remeasure_units(
         for th in old.units
     }
     meta["units_measured"]["loadavg_after"] = machine_meta()["loadavg"]
-    model = build(old.points, units, old.slowdown, meta)
+    model = build(old.points, units, old.slowdown, meta, precision=old.precision)
     model.save(path)
     return model
 
@@ -461,7 +523,7 @@ def remeasure_units(
 def main(argv: list[str] | None = None) -> int:
     """python -m hpcepm.plan.calibrate [--out PATH] [--samples N]: calibrate_here from the shell (the
     packaged calibration.json was made with --out hpcepm/plan/calibration.json --samples 4, its stopped-run
-    points with --stops-only --samples 8)."""
+    points with --stops-only --samples 8, its precision table with --precision-only --samples 3)."""
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m hpcepm.plan.calibrate")
@@ -478,7 +540,15 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="run the engine points of the stop rules (dn_final) again and refit, keeping the rest of --out",
     )
+    ap.add_argument(
+        "--precision-only",
+        action="store_true",
+        help="measure the float32 / float64 speed ratios again, keeping the rest of --out",
+    )
     a = ap.parse_args(argv)
+    if a.precision_only:
+        remeasure_precision(a.out or user_calibration_path(), samples=max(2, a.samples))
+        return 0
     if a.stops_only:
         remeasure_stops(a.out or user_calibration_path(), samples=a.samples)
         return 0

@@ -36,6 +36,15 @@ The machine terms are fitted on full runs only (the validated fit); stopped runs
 factor per D fitted to the stopped engine points (`machine` key "D/dn_final"). Result files rescale both
 by one factor, fitted to all their rows, each against the terms of its own rule.
 
+Precision (`precision: float32`): the counts are those of float64 (float32 runs other avalanche sequences
+of the same statistics), the time is multiplied by the measured ratio
+
+    p(D, L) = t(float32) / t(float64)   of engine runs of the same seeds, timed together
+              (`precision` table, calibrate.measure_precision), linear in ln N, clamped to its end values
+
+(no table: float64's time, with a note). Its relative error, that of the measured ratios, is interpolated
+the same way.
+
 Uncertainty of the predicted mean (one standard deviation, relative), in quadrature:
     counts     for each count, the fit's standard error at (N, x) and an extrapolation term k_c ln(N / N_top)
                (N_top the largest calibrated N), k_c = |error| / ln(N_top / N_next) of the same fit made
@@ -194,6 +203,8 @@ class CostModel:
     counts: dict[str, dict[str, dict[str, CountFit]]]  # "variant/dim" -> gamma str -> count -> fit
     cv: dict[str, float]
     meta: dict[str, Any]
+    # precision -> dim -> {"L": [...], "factor": [t(precision) / t(float64)], "rel_se": [...]}
+    precision: dict[str, dict[str, dict[str, list[float]]]] = field(default_factory=dict)
 
     # ---- units
     def unit_times(self, dim: int, L: int, threads: int = 1) -> tuple[dict[str, float], list[str]]:
@@ -221,6 +232,20 @@ class CostModel:
             return 1.0
         F = interp_lin_logx(L, tab["L"], tab["factor"])
         return 1.0 + (F - 1.0) * min(1.0, (busy - 1) / (P - 1))
+
+    def precision_factor(self, dim: int, L: int, precision: str) -> tuple[float, float, list[str]]:
+        """(p(D, L), its relative error, notes) of the module docstring; (1, 0, []) for float64."""
+        if precision == "float64":
+            return 1.0, 0.0, []
+        tab = self.precision.get(precision, {}).get(str(dim))
+        if not tab:
+            return 1.0, 0.0, [f"no {precision} timing in the calibration (D={dim}): float64's time is used "
+                              "(measure it with python -m hpcepm.plan.calibrate --precision-only)"]
+        notes = []
+        if not tab["L"][0] <= L <= tab["L"][-1]:
+            notes.append(f"D={dim} L={L} outside the measured {precision} speed ratios (L {tab['L'][0]}.."
+                         f"{tab['L'][-1]}): the nearest end's is used")
+        return interp_lin_logx(L, tab["L"], tab["factor"]), interp_lin_logx(L, tab["L"], tab["rel_se"]), notes
 
     # ---- counts
     def _count_fits(self, variant: str, dim: int, stop: str = "gamma_max"
@@ -310,17 +335,18 @@ class CostModel:
         busy: int = 1,
         variant: str = "standard",
         stop: str = "gamma_max",
+        precision: str = "float64",
     ) -> Prediction:
         """Mean seconds per sample of one worker, with its uncertainty (module docstring). A stopped sample
         is never predicted dearer than a full one (its counts are capped, and so is its time)."""
         if stop != "gamma_max":
-            full = self.predict(dim, L, x, gamma, threads, busy, variant)
-            pr = self._predict(dim, L, x, gamma, threads, busy, variant, stop)
+            full = self.predict(dim, L, x, gamma, threads, busy, variant, precision=precision)
+            pr = self._predict(dim, L, x, gamma, threads, busy, variant, stop, precision)
             return pr if pr.seconds <= full.seconds else full
-        return self._predict(dim, L, x, gamma, threads, busy, variant, stop)
+        return self._predict(dim, L, x, gamma, threads, busy, variant, stop, precision)
 
     def _predict(self, dim: int, L: int, x: float, gamma: float, threads: int, busy: int, variant: str,
-                 stop: str) -> Prediction:
+                 stop: str, precision: str = "float64") -> Prediction:
         counts, notes = self.predict_counts(variant, dim, L, x, gamma, stop)
         u, n2 = self.unit_times(dim, L, threads)
         notes += n2
@@ -344,7 +370,10 @@ class CostModel:
         var = sum((sens[k] * counts[k][1]) ** 2 for k in sens)
         d = max(0.0, math.log(L**dim / m.N_top)) if m.N_top > 0 else 0.0
         var += m.rel_rms**2 + (m.k_extrap * d) ** 2
-        return Prediction(t, math.sqrt(var), self.cv.get(str(dim), 0.2), c, shares, notes)
+        pf, pf_se, n3 = self.precision_factor(dim, L, precision)
+        var += pf_se**2
+        notes += n3
+        return Prediction(t * pf, math.sqrt(var), self.cv.get(str(dim), 0.2), c, shares, notes)
 
     def counts_of(self, p: Point) -> dict[str, float]:
         """p's mean counts, with sparse_events estimated (module docstring) where p lacks it."""
@@ -369,6 +398,7 @@ class CostModel:
             },
             "cv": self.cv,
             "points": [p.to_json() for p in self.points],
+            "precision": self.precision,
         }
 
     @classmethod
@@ -390,6 +420,7 @@ class CostModel:
             },
             cv={k: float(v) for k, v in d["cv"].items()},
             meta=d.get("meta", {}),
+            precision=d.get("precision", {}),  # absent in calibrations made before float32 was priced
         )
 
     def save(self, path: str | Path) -> None:
@@ -426,11 +457,13 @@ def build(
     slowdown: dict,
     meta: dict,
     machine_prior: dict[str, MachineFit] | None = None,
+    precision: dict | None = None,
 ) -> CostModel:
     """Fit everything from calibration points (module docstring). Points of source 'engine' were timed on
     the machine of `units` and fit lam, tau_T; result-file points only rescale them (`scale_machine`),
-    on top of `machine_prior` where a dimension has no engine points."""
-    model = CostModel(units, slowdown, points, {}, {}, {}, meta)
+    on top of `machine_prior` where a dimension has no engine points. `precision`: the measured speed
+    ratios of other precisions (CostModel.precision), kept as they are."""
+    model = CostModel(units, slowdown, points, {}, {}, {}, meta, dict(precision or {}))
     groups: dict[tuple[str, int, str, str], list[Point]] = {}
     for p in points:
         if p.stop == "gamma_max" and p.source.startswith(ENGINE + ":"):

@@ -125,6 +125,7 @@ def plan_job(
         snapshots=len(job.snapshots),
         avalanches=bool(job.avalanches),
         K=int(round(job.gamma_max / job.dgamma)),
+        precision=job.precision,
     )
     notes: list[str] = []
     rows: list[Row] = []
@@ -135,7 +136,7 @@ def plan_job(
         for x in xs:
             n = pts[(dim, L, x)]
             rule = member_stop(job, dim, L, x)
-            pr = model.predict(dim, L, x, job.gamma_max, threads, busy, job.variant, rule)
+            pr = model.predict(dim, L, x, job.gamma_max, threads, busy, job.variant, rule, job.precision)
             n_tot += n
             s_tot += n * pr.seconds
             sig_tot += n * pr.sigma

@@ -254,7 +254,7 @@ def refine(
             else:
                 shape, gj = 0.5, g_med
             pr = model.predict(dim, L, v if rt else x, job.gamma_max, threads, 1, job.variant,
-                               member_stop(job, dim, L, float(v)))
+                               member_stop(job, dim, L, float(v)), job.precision)
             pp.append(PointPlan(dim, L, x, v, n_old, n_old, shape, gj, pr.seconds * threads / 3600, False))
         if math.isfinite(w.x_c) and w.status in ("bracketed", "predicted"):
             _mark_peak(pp, w.x_c)
