@@ -236,6 +236,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from hpcepm.model.sample import precision_refusal
+
     args = parse_args(argv)
     print(f"benchmarks.large  {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}  cpus={os.cpu_count()} "
           f"R={args.R} seed={args.seed} repeat={args.repeat} load1={load1():.2f}", flush=True)
@@ -246,7 +248,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         two = run(spec_of(dim, L, args, threads=2), repeat=args.repeat)
         two.update(speedup=base["wall_s"] / two["wall_s"], same=two["digest"] == base["digest"])
         rows.append(two)
-        if not args.no_float32:
+        refused = precision_refusal(dim, L, "float32")
+        if refused:  # the engine refuses float32 there (hpcepm.model.sample.FLOAT32_MAX_N)
+            print(f"  D={dim} L={L}: no float32 rows: {refused}", file=sys.stderr, flush=True)
+        if not args.no_float32 and not refused:
             for T in (1, 2):
                 r = run(spec_of(dim, L, args, threads=T, precision="float32"), repeat=args.repeat)
                 r.update(speedup=base["wall_s"] / r["wall_s"], float32=float32_deviation(base, r))

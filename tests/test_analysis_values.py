@@ -129,13 +129,19 @@ def test_exponents_in_paper_variables(report):
     assert col["gammabar_over_nu"] == pytest.approx(2 * col["a"], rel=1e-12)
     assert col["nu"] == pytest.approx(1 / (2 * col["c"]), rel=1e-12)
     assert col["nu_err"] == pytest.approx(col["c_err"] / (2 * col["c"] ** 2), rel=1e-12)
-    # Three L values: the FWHM fit is loose (measured nu = 3.0 +- 1.1), the collapse much tighter
-    # (gammabar/nu = 0.99 +- 0.06, nu = 2.02 +- 0.17).
-    for g, dg, want, bound in ((pf["gammabar_over_nu"], pf["gammabar_over_nu_err"], 1.0, 0.2),
-                               (ff["nu"], ff["nu_err"], 2.0, 1.6),
-                               (col["gammabar_over_nu"], col["gammabar_over_nu_err"], 1.0, 0.1),
-                               (col["nu"], col["nu_err"], 2.0, 0.3)):
+    # Three L values: the FWHM fit is loose, the collapse much tighter. The errors depend on the
+    # bootstrap seed (B = 100; the collapse's replicates are re-optimized collapses, heavy-tailed): over
+    # seeds 0..31 the peak fit's gammabar/nu error is 0.10 .. 0.15, the FWHM fit's nu error 0.99 .. 1.40,
+    # the collapse's gammabar/nu error 0.044 .. 0.093 and its nu error 0.18 .. 0.43 (0.23 at seed 0, the
+    # one used here), each value within 1.02 errors of the planted one. The bounds are 1.5 times the
+    # largest error over those seeds, and the collapse's nu error is under half the FWHM fit's for each
+    # seed (at most 0.32 of it), so no bound holds only for a lucky seed.
+    for g, dg, want, bound in ((pf["gammabar_over_nu"], pf["gammabar_over_nu_err"], 1.0, 0.23),
+                               (ff["nu"], ff["nu_err"], 2.0, 2.1),
+                               (col["gammabar_over_nu"], col["gammabar_over_nu_err"], 1.0, 0.14),
+                               (col["nu"], col["nu_err"], 2.0, 0.65)):
         assert abs(g - want) < 3 * dg and 0 < dg < bound, (g, dg, want)
+    assert col["nu_err"] < 0.5 * ff["nu_err"], (col["nu_err"], ff["nu_err"])
 
 
 def test_width_exponent_from_fwhm_in_r(report):
@@ -241,3 +247,29 @@ def test_rc_fit_errors_are_calibrated():
     p = _pulls(rc_fit, {"x_inf": 0.6, "b": 0.5}, make, 200)
     for k, v in p.items():
         assert abs(np.median(v)) < 0.3 and 0.6 < np.std(v) < 1.3, (k, np.median(v), np.std(v))
+
+
+def test_residuals_above_tolerance_are_flagged(tmp_path):
+    """Per point: the largest residual_mean_stress and residual_line_means over its done samples
+    (`residual_*_max`); `residual_flag` iff one exceeds stats.RESIDUAL_TOLERANCE (1e-4), and a note in
+    report.md names the worst point. A value on a sample that is not done does not count."""
+    from hpcepm.analysis.stats import RESIDUAL_TOLERANCE
+
+    rows, g = scaling_rows(MODEL, 2, [16], [0.3, 0.5, 0.7], 6, np.random.default_rng(4), K=4)
+    T = rows.R.size
+    mean, line = np.full(T, 1e-15), np.full(T, 2e-15)
+    mean[(rows.R == 0.5) & (rows.sample == 2)] = 3e-4  # one drifted sample at R = 0.5
+    line[(rows.R == 0.7) & (rows.sample == 0)] = 0.9 * RESIDUAL_TOLERANCE  # below the tolerance
+    pending = (rows.R == 0.3) & (rows.sample == 1)
+    rows.status[pending] = 0
+    mean[pending] = 1.0  # a pending row's value never counts
+    rows.extra = {"residual_mean_stress": mean, "residual_line_means": line}
+    write_results(tmp_path / "r.h5", rows, g)
+    out = tmp_path / "rep"
+    assert main([str(tmp_path / "r.h5"), "--out", str(out), "--bootstrap", "20", "--no-figures"]) == 0
+    pts = {p["R"]: p for p in json.loads((out / "summary.json").read_text())["points"]}
+    assert [pts[R]["residual_flag"] for R in (0.3, 0.5, 0.7)] == [False, True, False]
+    assert pts[0.5]["residual_mean_stress_max"] == 3e-4 and pts[0.3]["residual_mean_stress_max"] == 1e-15
+    assert pts[0.7]["residual_line_means_max"] == 0.9 * RESIDUAL_TOLERANCE
+    assert "1 point(s) have end-of-run invariant residuals above 0.0001" in (out / "report.md").read_text()
+    assert "x=0.5" in (out / "report.md").read_text()

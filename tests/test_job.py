@@ -213,8 +213,10 @@ def test_memory_per_worker_formula() -> None:
     N, n_half = 1024**2, 1024 * 513
     held = 16 * N + 8 * N + 4 * N + 8 * 65536 + (8 * N + 8 * n_half) + 8 * (N + 3 * n_half) + 16 * 1024
     assert memory_per_worker(p) == held + 24 * N
-    p32 = SampleParams(dim=2, L=1024, R=0.5, precision="float32", snapshots=(0.1, 0.2))
-    held32 = 8 * N + 8 * N + 12 * N + 8 * 65536 + 4 * N + 4 * (N + 3 * n_half) + 16 * 1024
+    # float32 (at most 2^18 sites, sample.FLOAT32_MAX_N): 2D L = 512, plain kernel rows too
+    p32 = SampleParams(dim=2, L=512, R=0.5, precision="float32", snapshots=(0.1, 0.2))
+    N, n_half = 512**2, 512 * 257
+    held32 = 8 * N + 8 * N + 12 * N + 8 * 65536 + 4 * N + 4 * (N + 3 * n_half) + 16 * 512
     assert memory_per_worker(p32) == held32 + 24 * N
 
 

@@ -98,7 +98,7 @@ def test_a_declared_observable_goes_through_campaign_merge_and_reader(tmp_path, 
         # the physics agrees: the last grid point of the stored curve is the same stress
         np.testing.assert_allclose([got[k] for k in keys], sigma_last, rtol=0, atol=1e-12)
         c = read_results([path])
-        assert set(c.columns) == {c_.name for c_ in schema.output_columns() if c_.group == "obs"}
+        assert set(c.columns) == {c_.name for c_ in schema.output_columns()}  # obs/ and tasks/ values
         assert "sigma_end" in c.columns and c.columns["dn_max"] is c.dn_max
         by_key = {schema.key_str(k): v for k, v in zip(zip(c.dim, c.L, c.R, c.M, c.sample, strict=True),
                                                        c.columns["sigma_end"].tolist(), strict=True)}

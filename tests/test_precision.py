@@ -103,3 +103,56 @@ def test_float32_statistics_agree_with_float64_on_a_small_ensemble(dim, L):
         assert c["same_dn_max"] >= 0.8, c
         assert c["res_mean32"] < 1e-6 and c["res_mean64"] < 1e-13
         assert math.isfinite(c["dsig_max"]["mean32"])
+
+
+def test_float32_refused_above_float32_max_n(tmp_path):
+    """float32 only up to FLOAT32_MAX_N = 2^18 sites (2D L <= 512, 3D L <= 64): SampleParams raises
+    naming precision and the limit; a job exits 2 naming the ensemble's L and writes nothing; hpcepm-run
+    exits 2 and writes nothing."""
+    import subprocess
+    import sys
+
+    from hpcepm.model.sample import FLOAT32_MAX_N
+
+    assert FLOAT32_MAX_N == 2**18
+    SampleParams(dim=2, L=512, R=0.3, precision="float32")  # at the limit: accepted
+    SampleParams(dim=3, L=64, R=0.3, precision="float32")
+    SampleParams(dim=2, L=4096, R=0.3)  # float64 has no such limit
+    for dim, L in ((2, 513), (3, 65)):
+        with pytest.raises(ValueError, match=r"precision: float32 is refused above 262144 sites"):
+            SampleParams(dim=dim, L=L, R=0.3, precision="float32")
+    text = ("name: big\nseed: 1\nprecision: float32\noutput: big.h5\n"
+            "ensembles:\n  - {dim: 2, L: [64, 128]}\n  - {dim: 2, L: [256, 1024], R: 0.3, samples: 2}\n")
+    with pytest.raises(JobError, match=r"ensembles\[1\]\.L: float32 is refused .* got 2D L = 1024"):
+        parse_job(text.replace("{dim: 2, L: [64, 128]}", "{dim: 2, L: [64, 128], R: 0.3, samples: 2}"),
+                  tmp_path)
+    job = tmp_path / "big.yaml"
+    job.write_text(text.replace("{dim: 2, L: [64, 128]}", "{dim: 3, L: 16, R: 0.3, samples: 2}"))
+    r = subprocess.run([sys.executable, "-m", "hpcepm.cli.campaign", str(job)], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "ensembles[1].L: float32 is refused" in r.stderr, r.stderr
+    out = tmp_path / "r.json"
+    from pathlib import Path
+
+    run_cli = str(Path(sys.executable).with_name("hpcepm-run"))  # the console script
+    r = subprocess.run([run_cli, "--dim", "3", "--L", "96", "--R", "0.3", "--precision", "float32",
+                        "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "float32 is refused" in r.stderr, r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["big.yaml"]
+
+
+@pytest.mark.slow
+def test_float32_max_n_is_where_the_mean_stress_bias_passes_its_tolerance():
+    """The limit's measurement (benchmarks/float32_bias.py --engine, seed 17) on other seeds: the engine's
+    float32 sparse adds on a field loaded to gamma = 1.5 bias the mean stress drop by less than
+    FLOAT32_MAX_BIAS at the largest accepted lattices, and by more at the next sizes measured (the largest
+    over seeds 5 and 6 and both step sizes)."""
+    from benchmarks.float32_bias import engine_bias
+    from hpcepm.model.sample import FLOAT32_MAX_BIAS
+
+    def worst(dim, L):
+        return max(abs(v) for seed in (5, 6) for k, v in engine_bias(dim, L, 1.5, 20, seed=seed).items()
+                   if k != "fft")
+
+    assert worst(2, 512) < FLOAT32_MAX_BIAS and worst(3, 64) < FLOAT32_MAX_BIAS
+    assert worst(2, 1024) > FLOAT32_MAX_BIAS and worst(3, 96) > FLOAT32_MAX_BIAS

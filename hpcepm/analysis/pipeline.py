@@ -24,7 +24,7 @@ from .overshoot import (
 from .peaks import PeakStats, peak_with_errors
 from .reader import Campaign
 from .scaling import Collapse, Curve, Fit, collapse, collapse_free, powerlaw_fit, rc_fit
-from .stats import OBSERVABLES, Point, bootstrap_rng, control_name, point_table
+from .stats import OBSERVABLES, RESIDUAL_TOLERANCE, Point, bootstrap_rng, control_name, point_table
 
 COLLAPSE_BOOT_MAX = 50  # bootstrap replicates re-optimized for the collapse errors (cost ~ 20 ms each)
 COST_BOOT_MAX = 200  # bootstrap replicates per subsample of the error-vs-time curves
@@ -204,6 +204,15 @@ def analyze(c: Campaign, opt: Options | None = None) -> Analysis:
             "their Delta sigma_max is the maximum up to the stop, not over the whole run, so "
             "chi_dis(dsig_max) there is flagged (dsig_max_stopped); their mean curves end where the "
             "first sample stopped and their overshoot is unavailable")
+    bad = [p for p in points if p.residual_flag]
+    if bad:
+        worst = max(bad, key=lambda p: np.nanmax([p.residual_mean_stress, p.residual_line_means]))
+        a.notes.append(
+            f"{len(bad)} point(s) have end-of-run invariant residuals above {RESIDUAL_TOLERANCE:g} (flagged "
+            f"residual_flag; largest at D={worst.dim} L={worst.L} x={worst.x:g}: mean stress "
+            f"{worst.residual_mean_stress:.3g}, line means {worst.residual_line_means:.3g}): the stress "
+            "bookkeeping of those samples drifted (float64 gives ~1e-15, float32 ~1e-6), so their results "
+            "are suspect")
     if c.duplicates:
         a.notes.append(f"{c.duplicates} task(s) done in more than one file: the first file's row is used")
     return a

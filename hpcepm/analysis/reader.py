@@ -4,8 +4,9 @@ Several files of one job (same root attribute `job_hash`) combine into one `Camp
 task key string (schema.key_str: exact, and M = NaN, "no M", never breaks the match); a key done in any
 file counts once (the first file that has it done), and a key in several files keeps its most advanced
 status (schema.PROGRESS). Only rows with status done carry data; every other row is kept for the counts
-of incomplete points. Every declared obs column (hpcepm/model/outputs.py, group "obs") is read, as its
-`read_as` dtype, into `Campaign.columns`; a column declared after a file was written reads as its fill.
+of incomplete points. Every declared output column (hpcepm/model/outputs.py: obs/, and the per-task values
+of tasks/ such as the counters and residuals) is read, as its `read_as` dtype, into `Campaign.columns`; a
+column declared after a file was written reads as its fill.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ class Campaign:
     gamma_at_dsig_max: np.ndarray
     sigma: np.ndarray
     n: np.ndarray
-    columns: dict[str, np.ndarray] = field(default_factory=dict)  # every declared obs column, by name
+    columns: dict[str, np.ndarray] = field(default_factory=dict)  # every declared output column, by name
     snapshots: list[Snapshot] = field(default_factory=list)
     duplicates: int = 0
     warnings: list[str] = field(default_factory=list)
@@ -69,14 +70,15 @@ class Campaign:
         return self.status == DONE
 
 
-# tasks/* read for the analysis (name, dtype given); obs/* are every declared obs column.
+# tasks/* read for the analysis (name, dtype given); Campaign.columns has every declared output column.
 _TASK_FIELDS = {**{c.name: ("f8" if c.dtype.startswith("f") else "i8") for c in schema.KEY_COLUMNS},
                 schema.STATUS.name: "i8", "cpu_s": "f8", "wall_s": "f8"}
 _CAMPAIGN_FIELDS = {f.name for f in fields(Campaign)}
 
 
-def _obs_columns() -> list[schema.Column]:
-    return [c for c in schema.output_columns() if c.group == "obs"]
+def _output_columns() -> list[schema.Column]:
+    """Every declared output column (obs/ and the per-task values in tasks/: counters, residuals)."""
+    return list(schema.output_columns())
 
 
 def _attr_str(attrs: h5py.AttributeManager, name: str, path: str) -> str:
@@ -111,7 +113,7 @@ def _read_one(path: str) -> dict:
                 if name != schema.STATUS.name:
                     out[name] = np.asarray(f["tasks/" + name][...])
             T, K1 = out["status"].shape[0], out["gamma"].size
-            for c in _obs_columns():
+            for c in _output_columns():
                 shape = (T,) if c.kind == "scalar" else (T, K1)
                 if c.path in f or c.required:
                     out[c.name] = np.asarray(f[c.path][...], dtype=c.output.read_as)
@@ -208,11 +210,12 @@ def read_results(paths: Sequence[str | Path]) -> Campaign:
             out[sel] = np.asarray(f[name], dtype=dtype)[src_row[sel]]
         return out
 
-    columns = {c.name: gather(c.name, c.output.read_as) for c in _obs_columns()}
+    columns = {c.name: gather(c.name, c.output.read_as) for c in _output_columns()}
     c = Campaign(
         paths=[p for p, _ in files], job_hash=f0["job_hash"], job_name=f0["job_name"], variant=f0["variant"],
         gamma=f0["gamma"], **{name: gather(name, dt) for name, dt in _TASK_FIELDS.items()},
-        **{name: v for name, v in columns.items() if name in _CAMPAIGN_FIELDS}, columns=columns,
+        **{name: v for name, v in columns.items() if name in _CAMPAIGN_FIELDS and name not in _TASK_FIELDS},
+        columns=columns,
         duplicates=duplicates,
     )
     for _, f in files:

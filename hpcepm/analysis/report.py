@@ -67,6 +67,9 @@ def point_rows(a: Analysis) -> list[dict[str, Any]]:
             "cpu_s": p.cpu_s,
             "n_stopped": p.n_stopped,
             "dsig_max_stopped": p.stopped,
+            "residual_mean_stress_max": p.residual_mean_stress,
+            "residual_line_means_max": p.residual_line_means,
+            "residual_flag": p.residual_flag,
         }
         for name in OBSERVABLES:
             o = p.obs[name]

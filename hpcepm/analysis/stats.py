@@ -109,6 +109,15 @@ class Point:
     mean_n: np.ndarray = field(repr=False)
     se_n: np.ndarray = field(repr=False)
     n_stopped: int = 0  # done samples that ended before gamma_max by their stop rule (hpcepm.model.stops)
+    # largest end-of-run invariant residuals over the done samples (observables.py): a point where one
+    # exceeds RESIDUAL_TOLERANCE is flagged (`residual_flag`); NaN in files without the columns
+    residual_mean_stress: float = float("nan")
+    residual_line_means: float = float("nan")
+
+    @property
+    def residual_flag(self) -> bool:
+        """max residual_mean_stress or residual_line_means over the done samples > RESIDUAL_TOLERANCE."""
+        return any(v > RESIDUAL_TOLERANCE for v in (self.residual_mean_stress, self.residual_line_means))
 
     @property
     def stopped(self) -> bool:
@@ -120,6 +129,21 @@ class Point:
     @property
     def complete(self) -> bool:
         return self.n_done == self.n_total
+
+
+# Tolerance on the end-of-run invariants (stress units, thresholds = 1): float64 runs give ~1e-15 and
+# float32 ~1e-6 (README, "Threads and precision"); 1e-4 is the relative bias of the mean stress drop at
+# which float32 is refused (hpcepm.model.sample.FLOAT32_MAX_BIAS), here as an absolute drift against a
+# mean plastic strain of order 1 at gamma_max 2.
+RESIDUAL_TOLERANCE = 1e-4
+
+
+def _max_done(c: Campaign, name: str, done: np.ndarray) -> float:
+    col = c.columns.get(name)
+    if col is None or done.size == 0:
+        return float("nan")
+    v = np.asarray(col, dtype=np.float64)[done]
+    return float(np.max(v)) if np.any(np.isfinite(v)) else float("nan")
 
 
 def mean_curve(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -177,6 +201,8 @@ def point_table(c: Campaign, bootstrap: int = 1000, seed: int = 0) -> list[Point
                 n_checkpointed=int(np.sum(st == STATUS_CHECKPOINTED)), n_total=sel.size,
                 cpu_s=float(np.sum(c.cpu_s[done])), wall_s=float(np.sum(c.wall_s[done])), rows=done, obs=obs,
                 mean_sigma=ms, se_sigma=ss, mean_n=mn, se_n=sn, n_stopped=n_stopped,
+                residual_mean_stress=_max_done(c, "residual_mean_stress", done),
+                residual_line_means=_max_done(c, "residual_line_means", done),
             )
         )
     out.sort(key=lambda p: (p.dim, p.L, p.x))

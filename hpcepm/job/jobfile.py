@@ -66,7 +66,7 @@ from pathlib import Path
 from typing import Any
 
 from ..model import stops, variants
-from ..model.sample import DEFAULT_GAMMA_MAX, PRECISIONS, SampleParams
+from ..model.sample import DEFAULT_GAMMA_MAX, PRECISIONS, SampleParams, precision_refusal
 from .ensemble import ENSEMBLE_KEYS, Ensemble, parse_ensemble, parse_stop, sample_params
 from .errors import JobError, JobWarning
 from .hashes import LEGACY_MAX_THREADS, legacy_hashes, model_sha
@@ -287,6 +287,11 @@ def _parse(text: str, base_dir: Path, source: str | None, default_name: str | No
     if not isinstance(ens_raw, list) or not ens_raw:
         raise JobError("ensembles", f"expected a non-empty list of ensembles, got {describe(ens_raw)}")
     ensembles = tuple(parse_ensemble(f"ensembles[{i}]", e, variant, stop) for i, e in enumerate(ens_raw))
+    for i, e in enumerate(ensembles):
+        for L in e.L:
+            why = precision_refusal(e.dim, L, precision)
+            if why:
+                raise JobError(f"ensembles[{i}].L", f"{why} (job key precision: {precision})")
 
     job = Job(
         name=name, variant=variant, seed=seed, gamma_max=gamma_max, dgamma=dgamma, threads=threads,

@@ -26,6 +26,24 @@ VARIANTS = variants.NAMES  # the declared variant names (variants.py declares ea
 # hpcepm/job/jobfile.py "default gamma_max"), so the last 20% of the grid is a plateau.
 DEFAULT_GAMMA_MAX = 2.0
 PRECISIONS = ("float64", "float32")
+# float32 is refused above N = L^D = 2^18 (2D L <= 512, 3D L <= 64). Its field s = sigma - gamma reaches
+# |s| ~ 1.5-2 late in a run, where float32's spacing (1.2e-7 .. 2.4e-7) is that of the kernel's far field
+# at large L: each site rounds its add the same way, so the mean stress drop of an event is biased, not
+# noisy. The engine's own float32 adds (python -m benchmarks.float32_bias --engine: 20 one-site and 8-site
+# sparse steps with d ~ Exp(1), the mean change against the exact -sum(d)/N, on a loaded field at
+# gamma = 0, 0.5, 1.5): |bias| <= 8.7e-5 up to 2^18 sites, and 2D L = 1024: 5.9e-4, 2048: 2.1e-4,
+# 4096: 6.2e-3; 3D L = 96: 1.4e-4, 128: 1.8e-4, 164: 1.3e-3 (FFT steps: ~1e-7 at every size).
+FLOAT32_MAX_N = 2**18
+FLOAT32_MAX_BIAS = 1e-4  # the tolerance that sets FLOAT32_MAX_N: relative bias of the mean stress drop
+
+
+def precision_refusal(dim: int, L: int, precision: str) -> str:
+    """Why `precision` is refused on an L^dim lattice ('' when it is not): float32 above FLOAT32_MAX_N."""
+    if precision == "float32" and int(L) ** int(dim) > FLOAT32_MAX_N:
+        return (f"float32 is refused above {FLOAT32_MAX_N} sites (2D L <= 512, 3D L <= 64), got {dim}D "
+                f"L = {L}: there its stress adds bias the mean stress drop per event by more than "
+                f"{FLOAT32_MAX_BIAS:g} (python -m benchmarks.float32_bias --engine); use float64")
+    return ""
 
 
 @dataclass(frozen=True)
@@ -88,6 +106,9 @@ class SampleParams:
             raise ValueError(f"threads must be an integer >= 1, got {self.threads!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        why = precision_refusal(self.dim, self.L, self.precision)
+        if why:
+            raise ValueError(f"precision: {why}")
         snaps = tuple(float(s) for s in self.snapshots)
         if any(not (0.0 <= s <= self.gamma_max) for s in snaps) or list(snaps) != sorted(set(snaps)):
             raise ValueError(
