@@ -7,6 +7,7 @@ process group, so "kill the whole mpirun" means every process of the session.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -106,3 +107,15 @@ def wait_gone(proc: subprocess.Popen, timeout: float = 60) -> int:
     while session_pids(proc.pid) and time.monotonic() - t0 < timeout:
         time.sleep(0.05)
     return rc
+
+
+def smoke_job(d: Path, output: str | Path = "out.h5", **repl: str) -> Path:
+    """jobs/smoke.yaml written to d/job.yaml with its output replaced and each `old=new` text replaced."""
+    smoke = (REPO / "jobs" / "smoke.yaml").read_text()
+    text = re.sub(r"^output: .*$", f"output: {output}", smoke, flags=re.M)
+    for old, new in repl.items():
+        text = text.replace(old, new)
+    d.mkdir(parents=True, exist_ok=True)
+    p = d / "job.yaml"
+    p.write_text(text)
+    return p

@@ -58,14 +58,7 @@ ensembles:
 """
 
 
-def smoke_job(d: Path, output: str = "out.h5", **repl: str) -> Path:
-    text = re.sub(r"^output: .*$", f"output: {output}", SMOKE, flags=re.M)
-    for old, new in repl.items():
-        text = text.replace(old, new)
-    d.mkdir(parents=True, exist_ok=True)
-    p = d / "job.yaml"
-    p.write_text(text)
-    return p
+smoke_job = mh.smoke_job
 
 
 def write(d: Path, text: str, name: str = "job.yaml") -> Path:
