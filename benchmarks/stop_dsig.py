@@ -41,7 +41,7 @@ def one(args: tuple[int, int, float, int]) -> tuple[bool, float, float, float]:
     av = r.avalanches
     c = L ** (dim - 1)
     jumps = np.rint(av["dn"] * c).astype(np.int64)
-    nmax = int(round(r.dn_initial * c)) + np.cumsum(jumps)
+    nmax = np.cumsum(jumps)  # n counts from the end of the preparation (dn_initial is not in it)
     hit = np.flatnonzero(np.maximum.accumulate(jumps) >= c - nmax)
     i = int(hit[0]) if hit.size else av.size - 1
     up_to = float(av["dsig"][: i + 1].max())

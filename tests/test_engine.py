@@ -300,13 +300,21 @@ def test_random_thresholds_M_range(M):
     p = P(variant="random_thresholds", R=0.45, M=M, gamma_max=3.0, avalanches=True)
     sim, checked = checked_simulation(p, 7)
     th0 = sim.th.copy()
+    prep = np.zeros(p.N, dtype=bool)  # sites yielded in the relaxation at gamma = 0, whose marks are reset
+    reset = sim.rec.reset_marks
+
+    def keep_prep() -> None:
+        prep[:] = sim.rec.counts > 0
+        reset()
+
+    sim.rec.reset_marks = keep_prep
     # initial thresholds ~ Normal(M, 0.1^2): mean and standard deviation within 4 standard errors
     assert abs(th0.mean() - M) < 4 * 0.1 / math.sqrt(p.N)
     assert abs(th0.std(ddof=1) - 0.1) < 4 * 0.1 / math.sqrt(2 * p.N)
     sim.advance()
     r = sim.result()
     assert checked[0] > 0 and r.counters["triggers"] > 0
-    yielded = sim.rec.counts > 0
+    yielded = (sim.rec.counts > 0) | prep
     assert np.array_equal(sim.th[~yielded], th0[~yielded])  # a site that never yielded keeps its threshold
     # renewed where a site yielded ~ Normal(1, 0.1^2). The current values are biased up by selection (a low
     # threshold yields again sooner and is redrawn): measured +1.5 .. +4.3 SE, so the window is -4 .. +6 SE.
@@ -316,7 +324,8 @@ def test_random_thresholds_M_range(M):
     assert -4 * se < sim.th[yielded].mean() - 1.0 < 6 * se
     assert abs(sim.th[yielded].std(ddof=1) - 0.1) < 4 * 0.1 / math.sqrt(2 * ny)
     if M == 0.6:  # many sites start above their threshold: relaxed at strain 0, no trigger, no AQS step
-        assert r.dn_initial > 0 and r.dsig_initial != 0 and r.n[0] > 0 and r.avalanches[0]["gamma"] > 0
+        assert r.dn_initial > 0 and r.dsig_initial != 0 and r.avalanches[0]["gamma"] > 0 and prep.any()
+        assert r.n[0] == 0  # n counts from the end of that preparation
     assert r.residual_mean_stress < 1e-10 and r.residual_line_means < 1e-10
 
 

@@ -571,7 +571,7 @@ def test_variant_revision(tmp_path: Path) -> None:
     assert fb.model()["variant_revision"] == 1
     ens = [{"dim": 2, "L": 8, "M": 1.0, "samples": 1}]
     rt = _job(tmp_path, _with(variant="random_thresholds", ensembles=ens))
-    assert rt.model()["variant_revision"] == 1
+    assert rt.model()["variant_revision"] == 2
     assert "variant_revision" not in _job(tmp_path).model()
 
 

@@ -31,10 +31,11 @@ def _pair(seed: int = 1, switch: int | None = None, **kw):
 
 def _stop_index(p: SampleParams, full) -> int:
     """Index in the full run's avalanche list of the first AQS step after which 1 - n <= Delta n_max, from
-    the list alone: n after step i = (initial jump + the jumps so far) in sites of a line."""
+    the list alone: n after step i = the jumps so far in sites of a line (n counts from the end of the
+    preparation: the relaxation at gamma = 0, dn_initial, is not in it)."""
     c = p.L ** (p.dim - 1)
     jumps = np.rint(full.avalanches["dn"] * c).astype(np.int64)
-    nmax = int(round(full.dn_initial * c)) + np.cumsum(jumps)
+    nmax = np.cumsum(jumps)
     jmax = np.maximum.accumulate(jumps)
     hit = np.flatnonzero(jmax >= c - nmax)
     return int(hit[0]) if hit.size else -1
@@ -493,11 +494,12 @@ def test_pilots_give_each_shared_task_the_paper_jobs_rule():
 
 
 def test_exact_with_two_threads():
-    """Threaded steps (N >= PAR_MIN_N, here with a partial last chunk: 260 rows in 64 chunks) stop at the
-    same step with the same bits as one thread, and as the full run."""
+    """Threaded steps (N >= PAR_MIN_N: 260 rows, 52 chunks of 5; the partial last chunk is pinned by
+    tests/test_thread_edges.py at L = 514) stop at the same step with the same bits as one thread, and as
+    the full run."""
     from hpcepm.model.propagator import PAR_MIN_N, Propagator
 
-    assert 260**2 >= PAR_MIN_N and 260 % 64 != 0 and Propagator((2, 260), 2).parallel
+    assert 260**2 >= PAR_MIN_N and Propagator((2, 260), 2).parallel
     out = {}
     for threads in (1, 2):
         p = SampleParams(dim=2, L=260, R=0.2, gamma_max=0.8, threads=threads, stop="dn_final",

@@ -117,15 +117,16 @@ def test_random_thresholds_initial_relaxation_is_not_an_aqs_step():
         p = SampleParams(dim=2, L=32, R=0.45, variant="random_thresholds", M=0.7, gamma_max=2.0, dgamma=0.01,
                          avalanches=True)
         r = run(p, seed)
-        assert r.dn_initial > 0.1 and r.dsig_initial != 0 and r.n[0] >= r.dn_initial
+        assert r.dn_initial > 0.1 and r.dsig_initial != 0 and r.n[0] == 0
         assert r.gamma_at_dn_max > 0 and r.gamma_at_dsig_max > 0
         assert np.all(r.avalanches["gamma"] > 0) and r.dn_max == r.avalanches["dn"].max()
 
 
 def test_random_thresholds_dn_max_grows_towards_the_brittle_side():
     # <Delta n_max> at M = 0.7 (ductile) was 0.45 at L = 64, above the brittle M = 1.2 (0.30): the
-    # relaxation, not the yielding. Without it, <Delta n_max> grows with M (measured at L = 64:
-    # 0.10, 0.14, 0.21, 0.30 at M = 0.7, 0.8, 1.0, 1.2).
+    # relaxation, not the yielding. Without it, <Delta n_max> is flat from M = 0.7 to 0.8, then grows with M
+    # (measured at L = 64, 500 samples, n from the end of the preparation: 0.16, 0.16, 0.20, 0.30 at
+    # M = 0.7, 0.8, 1.0, 1.2; L = 32: 0.26, 0.25, 0.29, 0.39; benchmarks/rt_preparation.py).
     means = []
     for M in (0.7, 1.2):
         vals = [run(SampleParams(dim=2, L=32, R=0.45, variant="random_thresholds", M=M, gamma_max=2.0,
@@ -145,9 +146,9 @@ def test_relaxation_recorded_alike_by_engine_and_reference():
 
 def test_revision() -> None:
     # Convention: bumped when a variant's results change; force_balanced 1 (P0-copula start),
-    # random_thresholds 1 (the initial relaxation left out of the maxima), standard 0.
+    # random_thresholds 2 (1: the initial relaxation left out of the maxima; 2: and out of n), standard 0.
     assert {v.name: v.revision for v in variants.DECLARED} == {
-        "standard": 0, "force_balanced": 1, "random_thresholds": 1}
+        "standard": 0, "force_balanced": 1, "random_thresholds": 2}
 
 
 def test_yield_strain() -> None:

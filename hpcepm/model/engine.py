@@ -16,8 +16,10 @@ last AQS step left 1 - n <= Delta n_max (stops.answer_final on the recorder's in
 points below that next trigger are recorded, the later ones stay NaN. Nothing else changes: every step
 before is the same, so Delta n_max and its strain are bitwise those of a run to gamma_max.
 
-An initially unstable state is first relaxed as an avalanche at strain 0 (no trigger). An avalanche still
-unstable after params.step_limit steps raises RuntimeError.
+An initially unstable state is first relaxed as an avalanche at strain 0 (no trigger): the preparation,
+recorded apart (observables.py), after which the recorder forgets which sites have yielded, so n and the
+dn_final rule count the yields of AQS steps only. An avalanche still unstable after params.step_limit
+steps raises RuntimeError.
 
 Random numbers (INTERFACES.md): three PCG64 streams from the task seed, k = 0 initial state, 1 eta,
 2 thresholds; eta and z drawn from blocks (at most MAX_BLOCK draws, grown for a larger step), consumed

@@ -5,7 +5,8 @@ snapshot is recorded, and at the end (residuals).
 
 Lines: family a (axis a = 0..D-1) has L lines, line c = the L^(D-1) sites with coordinate a equal to c
 (2D: rows x = c and columns y = c; 3D: x-, y- and z-planes). line_counts[a * L + c] = how many distinct
-sites of that line have yielded at least once, and
+sites of that line have yielded at least once since the end of the preparation ("n from loading" below),
+and
 
     n = max over a, c of line_counts[a L + c] / L^(D-1).
 
@@ -17,15 +18,29 @@ first avalanche attaining them; with no avalanche at all they stay NaN. The maxi
 (a trigger and its avalanche) only:
 
     initial relaxation  an initially unstable state (random_thresholds with M < 1: the sites with
-                        |sigma| > threshold) relaxes at strain 0 without a trigger. It is not an AQS step:
-                        its jumps are recorded apart, as dn_initial and dsig_initial (0 when the start is
-                        stable), its yields count in n and in the counters, and it is left out of the
-                        maxima and of the avalanche list.
+                        |sigma| > threshold) relaxes at strain 0 without a trigger. It is the end of the
+                        preparation, not an AQS step: its jumps are recorded apart, as dn_initial and
+                        dsig_initial (0 when the start is stable), its yields count in the counters, and
+                        it is left out of the maxima and of the avalanche list.
+    n from loading      the marks "yielded at least once" (counts, line_counts, nmax) are reset when the
+                        initial relaxation ends, so n counts the yields of AQS steps only:
+
+                            n(gamma) = max over lines of (sites of the line yielded in an AQS step at a
+                                       strain <= gamma) / L^(D-1),   n = 0 before the first trigger,
+                            dn_initial = n of the preparation alone (it starts from 0)
+
+                        and a snapshot's per-site counts are the events of AQS steps only, so n at a
+                        snapshot strain is the line fill of (snapshot counts > 0). Applied to every
+                        relaxation at strain 0 (any variant, a state given by hand); a stable start
+                        (standard, force_balanced) has none, so nothing changes there.
 
 Why (docs/MODEL.md): at M = 0.8 the relaxation at gamma = 0 was the largest jump of n in 88% of the samples
 at L = 64 and in all of them at L = 128, so Delta n_max measured the preparation, not the yielding, and
-<Delta n_max> at M = 0.7 exceeded the brittle M = 1.2. The alternative, counting it as a step, is
-recoverable from the stored values: max(dn_max, dn_initial).
+<Delta n_max> at M = 0.7 exceeded the brittle M = 1.2. Left out of the maxima but kept in n, the
+preparation's yields still filled lines before loading began and lowered every later jump of n on them
+(the paper's random-threshold model is a prepare-then-load protocol, Popovic et al. 2018): hence the
+reset. Not stored: the preparation's per-site marks (N values), so n with the preparation counted is not
+recoverable from a result; benchmarks/rt_preparation.py measures the difference.
 
 Invariants at the end (sample.Result):
     residual_mean_stress = |mean(s_end) - (mean(s_0) - sum(d) / N)|          (the offset gamma cancels)
@@ -168,6 +183,7 @@ class Recorder:
         dn = (self.nmax - nmax_before) / self.per_line
         if initial:
             self.dn_initial, self.dsig_initial = dn, dsig
+            self.reset_marks()
             return
         if not dsig <= self.dsig_max:  # NaN-aware: the first avalanche sets it, later ones must exceed it
             self.dsig_max, self.gamma_at_dsig_max = dsig, gamma
@@ -175,6 +191,13 @@ class Recorder:
             self.dn_max, self.gamma_at_dn_max = dn, gamma
         if self.track:
             self.avalanches.append((gamma, events, sites, dsig, dn))
+
+    def reset_marks(self) -> None:
+        """Forget which sites have yielded (the end of the preparation, module docstring): n restarts
+        from 0. The avalanche marks (mark, aval_id) stay: aval_id only grows, so no old mark can match."""
+        self.counts[:] = 0
+        self.line_counts[:] = 0
+        self.nmax = 0
 
     def avalanche_array(self) -> np.ndarray:
         return np.array(self.avalanches, dtype=AVALANCHE_DTYPE)

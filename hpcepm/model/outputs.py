@@ -102,15 +102,17 @@ BUILTIN: tuple[Output, ...] = (
     _builtin("sigma", "f8", "curve", "obs", "1",
              "macroscopic stress mean(sigma_i) on the strain grid (shear modulus 1)"),
     _builtin("n", "f8", "curve", "obs", "1",
-             "max over lattice lines of the fraction of sites yielded at least once, on the strain grid"),
+             "max over lattice lines of the fraction of sites yielded at least once in AQS steps (from the "
+             "end of the preparation), on the strain grid"),
     _builtin("dn_max", "f8", "scalar", "obs", "1", "largest jump of n over one AQS step (Delta n_max)"),
     _builtin("dsig_max", "f8", "scalar", "obs", "1", "largest avalanche stress drop (Delta sigma_max)"),
     _builtin("gamma_at_dn_max", "f8", "scalar", "obs", "strain", "strain of the largest jump of n"),
     _builtin("gamma_at_dsig_max", "f8", "scalar", "obs", "strain", "strain of the largest stress drop"),
     # The relaxation of an unstable start at gamma = 0 (random_thresholds, M < 1): no AQS step, so recorded
-    # apart from the maxima (observables.py). Not required: files written before it lack it (read as NaN).
+    # apart from the maxima and from n (observables.py). Not required: files written before it lack it.
     Output("dn_initial", "f8", "scalar", "obs", "1",
-           "jump of n in the relaxation of the initial state at gamma = 0, not an AQS step (0: stable start)",
+           "n of the relaxation of the initial state at gamma = 0 alone, not an AQS step and not in n "
+           "(0: stable start)",
            math.nan, source="attr"),
     Output("dsig_initial", "f8", "scalar", "obs", "1",
            "stress drop of the relaxation of the initial state at gamma = 0 (0: stable start)",
@@ -141,7 +143,7 @@ AVALANCHE_FIELDS = {
     "events": ("1", "site yields in the avalanche"),
     "sites": ("1", "distinct sites that yielded"),
     "dsig": ("1", "stress drop: sum of the increments / N (shear modulus 1)"),
-    "dn": ("1", "jump of n over the AQS step"),
+    "dn": ("1", "jump of n over the AQS step (n from the end of the preparation)"),
 }
 
 # Observables computed from the finished engine state (source "extra"): declare new ones here.

@@ -21,7 +21,8 @@ q_a = 2 pi n_a / L, p_a = 2 - 2 cos q_a, P = p_x + p_y (+ p_z):
 
 An initially unstable state is relaxed first, as an avalanche at strain 0 with no trigger. It is no AQS
 step: its Delta_n and Delta_sigma are dn_initial and dsig_initial (0 for a stable start), outside the
-maxima and the avalanche list (its yields count in n and the counters).
+maxima and the avalanche list (its yields count in the counters). It ends the preparation: the per-site
+yield counts are then set to 0, so n, its jumps and the snapshots count the yields of AQS steps only.
 
 Random numbers: three PCG64 streams spawned from the task seed (k = 0 initial state, 1 eta, 2 thresholds);
 eta and new thresholds are drawn for the trigger, then per step for U in increasing flat index.
@@ -29,7 +30,8 @@ New threshold after a yield (random_thresholds):  th = 1 + 0.1 z,  z ~ N(0, 1), 
 
 Grid:  sigma(gamma_k) = mean(sigma) + (gamma_k - gamma) with the state after every avalanche triggered
 at a strain <= gamma_k;  n(gamma_k) likewise.
-n = max over line families (axes a = 0..D-1) and lines of (sites of the line yielded at least once) / L^(D-1);
+n = max over line families (axes a = 0..D-1) and lines of (sites of the line yielded at least once since
+the end of the preparation) / L^(D-1);
 Delta_n of an AQS step = (that max count after - before) / L^(D-1), from integers.
 The maxima keep the first avalanche attaining them, and stay NaN if there is none.
 Residuals at the end:
@@ -214,6 +216,8 @@ class ReferenceSimulation:
         dn = (self._nmax - nmax_before) / self._per_line
         if trigger is None:  # the initial relaxation: recorded apart, not an AQS step
             self.dn_initial, self.dsig_initial = dn, dsig
+            self._counts[...] = 0  # the end of the preparation: n counts loading yields only
+            self._nmax = 0
             return
         if not dsig <= self.dsig_max:  # NaN-aware: the first avalanche sets it, later ones must be larger
             self.dsig_max, self.gamma_at_dsig_max = dsig, self._gload

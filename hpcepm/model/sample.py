@@ -169,14 +169,16 @@ class Result:
 
     dsig_max: largest avalanche stress drop Delta_sigma = (sum of the avalanche's increments) / N.
     dn_max: largest jump of n over one AQS step (one trigger and its avalanche). The relaxation of an
-    unstable start at gamma = 0 is no AQS step: its jumps are dn_initial, dsig_initial, not in the maxima.
+    unstable start at gamma = 0 is no AQS step but the end of the preparation: its jumps are dn_initial,
+    dsig_initial, not in the maxima, and its yields are not in n.
     n: max over all lines (2D rows/columns; 3D x-, y-, z-planes) of the fraction of sites yielded
-    at least once.
+    at least once since the end of the preparation (in AQS steps; 0 before the first trigger).
     counters: triggers, steps (avalanche steps, the trigger's own included), events (site yields),
     fft_steps, sparse_steps.
     residual_mean_stress: |mean(sigma) - (mean(sigma_0) + gamma - sum(d)/N)| at the end.
     residual_line_means: max drift of the row/column (2D), x-/y-plane (3D) mean differences.
-    snapshot_counts: (S, L, ..., L) int32 per-site plastic-event counts at `snapshot_gamma`, if asked.
+    snapshot_counts: (S, L, ..., L) int32 per-site plastic-event counts at `snapshot_gamma`, if asked;
+    like n, counted from the end of the preparation.
     avalanches: AVALANCHE_DTYPE records, if asked.
     stop, gamma_stop: the stop rule's code and the strain at which the sample ended (hpcepm.model.stops);
     a stopped sample's curves are NaN past the next trigger, its dsig_max is the maximum up to gamma_stop.
@@ -200,7 +202,7 @@ class Result:
     snapshot_gamma: np.ndarray = field(default_factory=lambda: np.zeros(0))
     snapshot_counts: np.ndarray | None = None
     avalanches: np.ndarray | None = None
-    dn_initial: float = 0.0  # jump of n in the relaxation of an unstable start at gamma = 0 (not a step)
+    dn_initial: float = 0.0  # n of the relaxation of an unstable start at gamma = 0 alone (not a step)
     dsig_initial: float = 0.0  # its stress drop; both 0 for a stable start (observables.py)
     extra: dict[str, Any] = field(default_factory=dict)
     stop: int = 0  # code of the stop rule the sample ran with (stops.py); 0: gamma_max

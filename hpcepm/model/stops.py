@@ -20,7 +20,9 @@ Conventions (each pinned by a test of the same name in tests/test_stops.py):
                 trigger (the state after the last step holds until then), NaN above it
 
 Why the dn_final rule is exact: n(gamma) is a maximum over lines of the fraction of sites yielded at least
-once, so it never decreases and never exceeds 1: every later jump of n is <= 1 - n. The maximum keeps the
+once in an AQS step (counted from the end of the preparation, observables.py: the marks of a relaxation at
+gamma = 0 are reset before the first trigger, and the rule is only asked after an AQS step), so over the
+AQS steps it never decreases and never exceeds 1: every later jump of n is <= 1 - n. The maximum keeps the
 first step attaining it (a later step must exceed it strictly), so once Delta n_max >= 1 - n no later step
 can replace it: Delta n_max and gamma_at_dn_max are final, bitwise equal to those of a run to gamma_max of
 the same seed. Delta sigma_max is not: a stress drop is bounded only by the stress range (|sigma_j| <=

@@ -19,7 +19,8 @@ Conventions (each pinned by a test of the same name in tests/test_variants.py):
     revision    bumped when a change alters the results of existing tasks of the variant (a new start,
                 an observable redefined); job files put it in the model hash when > 0, so a result file
                 of an older revision is refused instead of mixed (force_balanced 1: the P0-copula start;
-                random_thresholds 1: the initial relaxation left out of the maxima)
+                random_thresholds 1: the initial relaxation left out of the maxima; 2: and out of n,
+                which counts from the end of the preparation)
     yield strain the measured mean strain of the largest jump of n, per D, against the axis x (brittle =
                 small x); job validation warns when gamma_max is below it at the job's most brittle x
 """
@@ -114,7 +115,7 @@ DECLARED: tuple[Variant, ...] = (
         start=initial.force_balanced_start, yield_strain=_YIELD_FORCE_BALANCED,
     ),
     Variant(
-        name="random_thresholds", code=2, control="M", fixed_R=0.45, revision=1,
+        name="random_thresholds", code=2, control="M", fixed_R=0.45, revision=2,
         description="P0(R) stresses (R fixed, 0.45 by default), thresholds Normal(M, 0.01), "
                     "redrawn Normal(1, 0.01) at every yield",
         start=initial.random_thresholds_start, renews_thresholds=True, yield_strain=_YIELD_RANDOM_THRESHOLDS,
