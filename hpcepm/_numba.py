@@ -21,14 +21,41 @@ import os
 from pathlib import Path
 
 
-def _cache_dir() -> str:
+def model_hash() -> str:
+    """16 hex digits of sha256 over the names and bytes of hpcepm/model/*.py: the version of the kernels."""
     here = Path(__file__).resolve().parent / "model"
     h = hashlib.sha256()
     for p in sorted(here.glob("*.py")):
         h.update(p.name.encode())
         h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _cache_dir() -> str:
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "hpcepm" / "numba"
-    return str(base / h.hexdigest()[:16])
+    return str(base / model_hash())
+
+
+# Written into the cache folder once warm_up has compiled every kernel of this model version there, so
+# that a campaign can say why its first minute shows no progress (hpcepm.model.engine.compile_kernels).
+STAMP = ".hpcepm-kernels"
+
+
+def kernels_compiled() -> bool:
+    """Whether NUMBA_CACHE_DIR holds this model version's compiled kernels (its stamp names model_hash())."""
+    try:
+        return (Path(os.environ["NUMBA_CACHE_DIR"]) / STAMP).read_text().strip() == model_hash()
+    except (KeyError, OSError):
+        return False
+
+
+def mark_compiled() -> None:
+    """Write the stamp of kernels_compiled() (temporary file and rename: a reader never sees half of it)."""
+    d = Path(os.environ["NUMBA_CACHE_DIR"])
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f"{STAMP}.{os.getpid()}"
+    tmp.write_text(model_hash() + "\n")
+    tmp.replace(d / STAMP)
 
 
 def _wide_vectors() -> None:
@@ -38,7 +65,7 @@ def _wide_vectors() -> None:
         import llvmlite.binding as llvm
 
         features = llvm.get_host_cpu_features().flatten()
-    except Exception:  # noqa: BLE001 - no feature list: numba's defaults
+    except (ImportError, AttributeError, RuntimeError, OSError):  # no feature list: numba's defaults
         return
     if "+avx512f" in features.split(","):
         os.environ["NUMBA_CPU_FEATURES"] = features + ",-prefer-256-bit"

@@ -36,7 +36,9 @@ fi
 stamp="$VENV/.hpcepm-installed"
 want="$(cat pyproject.toml scripts/install.sh | sha256sum | cut -c1-16)-$H5PY_VERSION-$MPI4PY_VERSION"
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$VENV/bin/python" -c 'import h5py, sys; sys.exit(0 if h5py.get_config().mpi else 1)' 2>/dev/null; then
-  log "up to date ($VENV)"; exit 0
+  log "up to date ($VENV)"
+  "$VENV/bin/python" -m hpcepm.model.warmup  # a changed model (git pull) compiles here, not in a campaign
+  exit 0
 fi
 
 [ -x "$VENV/bin/python" ] || { log "creating $VENV"; "$PYTHON" -m venv "$VENV"; }
@@ -62,3 +64,5 @@ $PIP install -q --no-deps "$tagdir"/h5py-"$H5PY_VERSION"-*.whl
 $PIP install -q -e ".[analysis,test]"
 "$VENV/bin/python" -c 'import h5py, mpi4py; assert h5py.get_config().mpi, "h5py built without MPI"; print("[install] h5py", h5py.__version__, "HDF5", h5py.version.hdf5_version, "mpi4py", mpi4py.__version__)'
 echo "$want" > "$stamp"
+# the engine's kernels into numba's cache (~1 min once), so the first campaign does not sit silent
+"$VENV/bin/python" -m hpcepm.model.warmup

@@ -51,10 +51,11 @@ class Report:
 
 
 def warm_up() -> None:
-    """Pay the engine's one-off start-up (numba cache loads) before the first task, not inside its cpu_s."""
-    from ..model.engine import warm_up as engine_warm_up
+    """Pay the engine's one-off start-up (numba cache loads, or the compile of a cold cache, which it
+    logs) before the first task, not inside its cpu_s."""
+    from ..model.warmup import compile_kernels
 
-    engine_warm_up()
+    compile_kernels(log=log.info)
 
 
 def run_task(task, index: int, attempts: int, *, output: Path, model_hash: str,

@@ -39,9 +39,10 @@ class UsageError(ValueError):
 def run_sample(params: SampleParams, seed: int) -> Result:
     """The engine's run on SeedSequence(seed); imported lazily so that --help works without it. The
     process's one-off numba cache loads are paid first, so the reported wall/CPU time is the sample's."""
-    from ..model.engine import run, warm_up
+    from ..model.engine import run
+    from ..model.warmup import compile_kernels
 
-    warm_up()
+    compile_kernels(log=lambda m: print(f"hpcepm-run: {m}", file=sys.stderr, flush=True))
     return run(params, np.random.SeedSequence(seed))
 
 
@@ -62,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hpcepm-run: interrupted, nothing written", file=sys.stderr)
         return 130
-    except Exception as exc:  # a runaway avalanche, a missing engine: say what, exit 1
+    except (RuntimeError, MemoryError, OSError) as exc:  # a runaway avalanche, no memory: say what, exit 1
         print(f"hpcepm-run: error: the run failed: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     print(summary(params, seed, result))

@@ -1,0 +1,65 @@
+"""The kernels' compile: paid by `make install` (python -m hpcepm.model.warmup), and said when a campaign
+or hpcepm-run finds the cache cold (hpcepm/model/warmup.py, the stamp of hpcepm/_numba.py)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hpcepm import _numba
+from hpcepm.model import warmup
+
+
+def test_stamp_names_the_model_version(tmp_path, monkeypatch):
+    """kernels_compiled() iff NUMBA_CACHE_DIR holds a stamp naming model_hash(): none, or another version's
+    (a user's own NUMBA_CACHE_DIR survives upgrades), is cold; mark_compiled() makes it warm."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    assert not _numba.kernels_compiled()
+    _numba.mark_compiled()
+    assert _numba.kernels_compiled()
+    assert (tmp_path / "cache" / _numba.STAMP).read_text().strip() == _numba.model_hash()
+    (tmp_path / "cache" / _numba.STAMP).write_text("0123456789abcdef\n")
+    assert not _numba.kernels_compiled()
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == [_numba.STAMP]  # no temporary left
+
+
+def test_model_hash_follows_the_model_sources():
+    """The cache folder and the stamp are named after the bytes of hpcepm/model/*.py (16 hex digits)."""
+    import hashlib
+
+    here = Path(_numba.__file__).parent / "model"
+    h = hashlib.sha256()
+    for p in sorted(here.glob("*.py")):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    assert _numba.model_hash() == h.hexdigest()[:16]
+    assert _numba._cache_dir().endswith(os.sep + _numba.model_hash())
+
+
+def test_warm_cache_says_nothing(monkeypatch):
+    """With this version's stamp in the cache, compile_kernels only loads (returns None, logs nothing)."""
+    _numba.mark_compiled()  # this process has loaded (hence compiled) the kernels through the suite
+    said: list[str] = []
+    assert warmup.compile_kernels(log=said.append) is None and said == []
+
+
+@pytest.mark.slow
+def test_cold_cache_is_compiled_once_and_said(tmp_path):
+    """hpcepm-run on an empty NUMBA_CACHE_DIR says "compiling kernels" on stderr, stamps the cache, and the
+    next run says nothing; both give the same result."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "nb")}
+    run_cli = str(Path(sys.executable).with_name("hpcepm-run"))
+    outs = []
+    for i in range(2):
+        out = tmp_path / f"r{i}.json"
+        r = subprocess.run([run_cli, "--dim", "2", "--L", "8", "--R", "0.3", "--gamma-max", "0.2",
+                            "--out", str(out)], env=env, capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr
+        outs.append((r.stderr, out.read_text()))
+    assert warmup.COLD in outs[0][0] and "kernels compiled in" in outs[0][0]
+    assert warmup.COLD not in outs[1][0]
+    assert (tmp_path / "nb" / _numba.STAMP).read_text().strip() == _numba.model_hash()
