@@ -444,9 +444,11 @@ def measure_precision(
 ) -> dict[str, Any]:
     """The `precision` table of CostModel (costmodel's docstring): per (D, L), `samples` seeds run to
     `gamma` in float64 and in each other precision, alternately (so that a drift of the machine's speed
-    enters both), after one untimed run per shape and precision that builds kernel, FFT plan and caches;
-    factor = sum of the other's CPU seconds / sum of float64's, rel_se = the standard error of the
-    per-seed ratios relative to their mean."""
+    enters both), after one untimed run per shape and precision that builds kernel, FFT plan and caches.
+    float32 runs other avalanche sequences of the same statistics (its own event counts), so the ratio is
+    taken per event, the unit most of a sample's time scales with: factor = (sum t / sum events of the
+    other precision) / (the same of float64), rel_se = the standard error of the per-seed ratios of
+    t / events relative to their mean."""
     table: dict[str, Any] = {pr: {} for pr in precisions}
     for dim, Ls in sorted(shapes.items()):
         for pr in precisions:
@@ -455,14 +457,19 @@ def measure_precision(
             for pr in ("float64", *precisions):
                 profile_run(dim, L, x, 10**6, (min(0.05, gamma),), precision=pr)
             t = {pr: [] for pr in ("float64", *precisions)}
+            ev = {pr: [] for pr in t}
             for s in range(samples):
                 for pr in t:
-                    t[pr].append(profile_run(dim, L, x, s, (gamma,), precision=pr)[-1]["cpu"])
+                    end = profile_run(dim, L, x, s, (gamma,), precision=pr)[-1]
+                    t[pr].append(end["cpu"])
+                    ev[pr].append(max(1, end["events"]))
             for pr in precisions:
-                ratios = np.array(t[pr]) / np.array(t["float64"])
+                per = {q: np.array(t[q]) / np.array(ev[q]) for q in (pr, "float64")}
+                ratios = per[pr] / per["float64"]
                 row = table[pr][str(dim)]
                 row["L"].append(L)
-                row["factor"].append(float(np.sum(t[pr]) / np.sum(t["float64"])))
+                row["factor"].append(float((np.sum(t[pr]) / np.sum(ev[pr]))
+                                           / (np.sum(t["float64"]) / np.sum(ev["float64"]))))
                 se = float(ratios.std(ddof=1) / math.sqrt(samples) / ratios.mean()) if samples > 1 else 0.1
                 row["rel_se"].append(se)
                 if log:
