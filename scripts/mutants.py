@@ -22,6 +22,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 T = "tests/test_stops.py"
+AVAL = ("        if result.avalanches is not None:\n"
+        "            save_avalanches(self.path, key, result.avalanches)\n")
+STATUS_DONE = '        self._put(STATUS.path, row, DONE, f"status of {key_str(key)}")\n'
 
 # name, file, old, new, tests (pytest node ids or -k expressions after "-k ")
 MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
@@ -67,8 +70,8 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
     (
         "planner ignores the rule",
         "hpcepm/plan/planner.py",
-        "job.variant, rule)",
-        "job.variant)",
+        "job.variant, rule, job.precision)",
+        "job.variant, precision=job.precision)",
         [f"{T}::test_planner_predicts_the_stopped_cost"],
     ),
     (
@@ -119,6 +122,105 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
         '            "gamma_stop": np.array(self._gamma_stop),\n',
         "",
         [f"{T}::test_checkpoint_before_the_stop_resumes_bitwise"],
+    ),
+    # ---- issues 17-19 (this session's conventions)
+    (
+        "float32 limit off",
+        "hpcepm/model/sample.py",
+        'if precision == "float32" and int(L) ** int(dim) > FLOAT32_MAX_N:',
+        'if precision == "float32" and int(L) ** int(dim) > 4 * FLOAT32_MAX_N:',
+        ["tests/test_precision.py::test_float32_refused_above_float32_max_n"],
+    ),
+    (
+        "residuals of rows not done count",
+        "hpcepm/analysis/stats.py",
+        "    v = np.asarray(col, dtype=np.float64)[done]\n",
+        "    v = np.asarray(col, dtype=np.float64)[np.isin(c.R, c.R[done])]\n",
+        ["tests/test_analysis_values.py::test_residuals_above_tolerance_are_flagged"],
+    ),
+    (
+        "refine gives every member the first ensemble's R",
+        "hpcepm/plan/jobwrite.py",
+        '            lines.append(f"    R: {R!r}")',
+        '            lines.append(f"    R: {job.ensembles[0].R[0]!r}")',
+        ["tests/test_refine.py::test_refine_keeps_precision_and_each_ensembles_fixed_R"],
+    ),
+    (
+        "planner memory in float64",
+        "hpcepm/plan/planner.py",
+        "        precision=job.precision,\n",
+        '        precision="float64",\n',
+        ["tests/test_plan.py::test_precision_factor_prices_float32"],
+    ),
+    (
+        "planner time without the precision ratio",
+        "hpcepm/plan/costmodel.py",
+        "        return Prediction(t * pf, math.sqrt(var)",
+        "        return Prediction(t, math.sqrt(var)",
+        ["tests/test_plan.py::test_precision_factor_prices_float32"],
+    ),
+    (
+        "unit timer without the scan",
+        "hpcepm/plan/units.py",
+        "0.0, unstable, True)",
+        "0.0, unstable, False)",
+        ["tests/test_plan.py::test_unit_timer_runs_the_engines_sparse_kernel"],
+    ),
+    (
+        "no reset after the preparation",
+        "hpcepm/model/observables.py",
+        "        self.counts[:] = 0\n        self.line_counts[:] = 0\n        self.nmax = 0\n",
+        "        pass\n",
+        ["tests/test_preparation.py"],
+    ),
+    (
+        "FWHM in r as FWHM / x_c",
+        "hpcepm/analysis/peaks.py",
+        "    return x_c * (1.0 / x_left - 1.0 / x_right)",
+        "    return (x_right - x_left) / x_c",
+        ["tests/test_analysis_units.py::test_fwhm_r_is_x_c_times_difference_of_inverse_crossings"],
+    ),
+    (
+        "R_o read from small R",
+        "hpcepm/analysis/pipeline.py",
+        "    upward = onset_crossing(xj, amp, amp_boot, all_x)",
+        "    upward = onset_crossing(xj, amp, amp_boot, all_x)\n    crossing = upward",
+        ["tests/test_estimators.py::test_R_o_scan_leaves_out_stopped_points"],
+    ),
+    (
+        "bootstrap never draws the last sample",
+        "hpcepm/analysis/stats.py",
+        "        idx = rng.integers(0, n, size=(nb, n))",
+        "        idx = rng.integers(0, max(n - 1, 1), size=(nb, n))",
+        ["tests/test_bootstrap_small.py"],
+    ),
+    (
+        "status written before the avalanche list",
+        "hpcepm/results/hdf5.py",
+        AVAL + STATUS_DONE,
+        STATUS_DONE + AVAL,
+        ["-k", "avalanche_list_fault", "tests/test_storage_injected.py"],
+    ),
+    (
+        "partial last sparse chunk dropped",
+        "hpcepm/model/propagator.py",
+        "        self._chrows = -(-units // self._nch)\n",
+        "        self._chrows = units // self._nch\n",
+        ["tests/test_thread_edges.py"],
+    ),
+    (
+        "README example imports a module that is gone",
+        "README.md",
+        "from hpcepm.model.sample import SampleParams\n",
+        "from hpcepm.sample import SampleParams\n",
+        ["tests/test_docs.py"],
+    ),
+    (
+        "paper-2d high wing back to the paper's count",
+        "jobs/paper-2d.yaml",
+        "{start: 0.35, stop: 0.45, step: 0.02}, samples: 40, stop: gamma_max}",
+        "{start: 0.35, stop: 0.45, step: 0.02}, samples: 100, stop: gamma_max}",
+        ["tests/test_job.py::test_shipped_job_contents"],
     ),
 ]
 
