@@ -100,13 +100,14 @@ def extend(base: CostModel, pts: list[Point]) -> CostModel:
 def points_from_results(path: str) -> list[Point]:
     """One Point per (dim, L, R/M, threads, stop rule) of the done rows of a result file (module docstring;
     a file written before obs/stop ran every sample to gamma_max)."""
-    from ..analysis.reader import ResultFileError, _open
-    from ..results.schema import stop_codes
+    from ..results.schema import open_ro, stop_codes
 
+    if not Path(path).is_file():
+        raise CalibrationError(f"{path}: no such file")
     try:
-        f = _open(path)
-    except ResultFileError as e:
-        raise CalibrationError(str(e)) from None
+        f = open_ro(path)
+    except OSError as e:
+        raise CalibrationError(f"{path}: not an HDF5 file, so not an hpcepm result file ({e})") from None
     with f:
         if f.attrs.get("format") not in ("hpcepm-results", b"hpcepm-results"):
             raise CalibrationError(f"{path}: not an hpcepm result file")
