@@ -8,8 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 from hpcepm import _numba
 from hpcepm.model import warmup
 
@@ -47,10 +45,16 @@ def test_warm_cache_says_nothing(monkeypatch):
     assert warmup.compile_kernels(log=said.append) is None and said == []
 
 
-@pytest.mark.slow
-def test_cold_cache_is_compiled_once_and_said(tmp_path):
-    """hpcepm-run on an empty NUMBA_CACHE_DIR says "compiling kernels" on stderr, stamps the cache, and the
-    next run says nothing; both give the same result."""
+def test_cold_cache_is_said_once_then_stamped(tmp_path):
+    """hpcepm-run on a cache without this version's stamp says "compiling kernels" and the time on stderr,
+    stamps the cache, and the next run says nothing; both give the same result. (The cache is a copy of
+    this process's compiled one, unstamped, so numba only loads it: the test takes seconds, not the
+    minute of a real compile, and the contract it checks is the stamp's.)"""
+    import shutil
+
+    warmup.compile_kernels()  # this process's cache holds every kernel
+    src = Path(os.environ["NUMBA_CACHE_DIR"])
+    shutil.copytree(src, tmp_path / "nb", ignore=shutil.ignore_patterns(_numba.STAMP))
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "nb")}
     run_cli = str(Path(sys.executable).with_name("hpcepm-run"))
     outs = []
@@ -63,3 +67,9 @@ def test_cold_cache_is_compiled_once_and_said(tmp_path):
     assert warmup.COLD in outs[0][0] and "kernels compiled in" in outs[0][0]
     assert warmup.COLD not in outs[1][0]
     assert (tmp_path / "nb" / _numba.STAMP).read_text().strip() == _numba.model_hash()
+    import json
+
+    a, b = (json.loads(o) for _, o in outs)
+    for d in (a, b):  # the run's own time and creation stamp differ, nothing else
+        del d["created"], d["result"]["wall_s"], d["result"]["cpu_s"]
+    assert a == b
