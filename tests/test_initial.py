@@ -12,6 +12,7 @@ from hpcepm.model import initial
 from hpcepm.model.initial import (
     R_SWITCH,
     acceptance_rate,
+    force_balanced_copula_stresses,
     force_balanced_stresses,
     initial_state,
     p0_density,
@@ -143,7 +144,7 @@ def test_standard_stresses_deterministic_and_block_convention() -> None:
     assert not np.array_equal(standard_stresses(_rng(8), shape, 0.3), a)
 
 
-# --- force_balanced_stresses -----------------------------------------------------------------------
+# --- force_balanced_copula_stresses (variant force_balanced_copula) ----------------------------------------
 
 
 def _line_sums(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -156,9 +157,9 @@ def _line_sums(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize("shape", [(4, 4), (5, 5), (7, 7), (64, 64), (4, 4, 4), (5, 5, 5), (16, 16, 16)])
 @pytest.mark.parametrize("R", [0.1, 0.3, 0.6, 1.0, 5.0])
-def test_force_balanced_line_sums_are_zero(shape: tuple[int, ...], R: float) -> None:
+def test_force_balanced_copula_line_sums_are_zero(shape: tuple[int, ...], R: float) -> None:
     # Convention: every x-line and y-line sum (2D rows/columns, 3D x-/y-planes) is 0, so mean = 0.
-    x = force_balanced_stresses(_rng(), shape, R)
+    x = force_balanced_copula_stresses(_rng(), shape, R)
     assert x.dtype == np.float64 and x.flags.c_contiguous and x.shape == shape
     assert np.all(np.abs(x) < 1.0)
     line_size = x.size // shape[0]
@@ -168,8 +169,8 @@ def test_force_balanced_line_sums_are_zero(shape: tuple[int, ...], R: float) -> 
     assert abs(float(np.mean(x))) <= 1e-14
 
 
-def test_force_balanced_3d_z_planes_free() -> None:
-    x = force_balanced_stresses(_rng(), (8, 8, 8), 0.2)
+def test_force_balanced_copula_3d_z_planes_free() -> None:
+    x = force_balanced_copula_stresses(_rng(), (8, 8, 8), 0.2)
     z_sums = x.sum(axis=(0, 1))
     assert np.ptp(z_sums) > 1e-3
 
@@ -190,56 +191,57 @@ def _p0_cdf(R: float):
 
 @pytest.mark.parametrize("shape", [(128, 128), (24, 24, 24)])
 @pytest.mark.parametrize("R", [0.05, 0.1, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 3.0])
-def test_force_balanced_std_is_std_of_P0(shape: tuple[int, ...], R: float) -> None:
+def test_force_balanced_copula_std_is_std_of_P0(shape: tuple[int, ...], R: float) -> None:
     # Convention: the one-site law is P0(R) of the standard start, so std = std(P0(R)) (within 2%),
     # which is R (1 - R^2 + ...) for small R: std = R within 2% for R <= 0.1.
-    x = force_balanced_stresses(_rng(), shape, R)
+    x = force_balanced_copula_stresses(_rng(), shape, R)
     assert np.std(x) / _p0_std(R) == pytest.approx(1.0, abs=0.02)
     if R <= 0.1:
         assert np.std(x) / R == pytest.approx(1.0, abs=0.02)
 
 
 @pytest.mark.parametrize("R", [0.3, 0.6, 1.0])
-def test_force_balanced_one_site_law_is_P0(R: float) -> None:
+def test_force_balanced_copula_one_site_law_is_P0(R: float) -> None:
     # Kolmogorov-Smirnov against P0(R) (the old clipped construction: p ~ 0 at R = 0.6 and 1).
-    x = force_balanced_stresses(_rng(2), (256, 256), R).ravel()
+    x = force_balanced_copula_stresses(_rng(2), (256, 256), R).ravel()
     assert stats.kstest(x, _p0_cdf(R)).pvalue > 0.01
 
 
 @pytest.mark.parametrize("R", [0.6, 1.0, 5.0])
-def test_force_balanced_no_pile_up_at_threshold(R: float) -> None:
+def test_force_balanced_copula_no_pile_up_at_threshold(R: float) -> None:
     # The sites within 0.01 of a threshold are as few as P0 puts there (1e-4 of them at R = 1), not the
     # ~30% that clipping piled at |sigma| = 0.999.
-    x = force_balanced_stresses(_rng(4), (256, 256), R)
+    x = force_balanced_copula_stresses(_rng(4), (256, 256), R)
     expected = 2.0 * (1.0 - float(_p0_cdf(R)(0.99)))
     assert np.max(np.abs(x)) < 1.0
     assert np.mean(np.abs(x) > 0.99) <= 3.0 * expected + 5.0 / x.size
 
 
-def test_force_balanced_small_R_is_balanced_gaussian() -> None:
+def test_force_balanced_copula_small_R_is_balanced_gaussian() -> None:
     # For small R the map T is linear: sigma = R c P z, P = double centering, c = 1/sqrt(1 - (Lx+Ly-1)/N).
     R = 0.002
     shape = (6, 9)
     z = _rng(3).standard_normal(shape)
     p = z - z.mean(axis=1, keepdims=True) - z.mean(axis=0, keepdims=True) + z.mean()
     c = 1.0 / math.sqrt(1.0 - (6 + 9 - 1) / 54)
-    np.testing.assert_allclose(force_balanced_stresses(_rng(3), shape, R), R * c * p, rtol=0, atol=1e-3 * R)
+    np.testing.assert_allclose(force_balanced_copula_stresses(_rng(3), shape, R), R * c * p, rtol=0,
+                               atol=1e-3 * R)
 
 
-def test_force_balanced_is_gaussian_for_small_R() -> None:
-    x = force_balanced_stresses(_rng(), (256, 256), 0.05).ravel()
+def test_force_balanced_copula_is_gaussian_for_small_R() -> None:
+    x = force_balanced_copula_stresses(_rng(), (256, 256), 0.05).ravel()
     assert stats.kurtosis(x) == pytest.approx(0.0, abs=0.1)
 
 
-def test_force_balanced_deterministic() -> None:
-    a = force_balanced_stresses(_rng(5), (33, 33), 0.8)
-    assert np.array_equal(a, force_balanced_stresses(_rng(5), (33, 33), 0.8))
+def test_force_balanced_copula_deterministic() -> None:
+    a = force_balanced_copula_stresses(_rng(5), (33, 33), 0.8)
+    assert np.array_equal(a, force_balanced_copula_stresses(_rng(5), (33, 33), 0.8))
 
 
 @pytest.mark.parametrize("shape", [(16,), (4, 4, 4, 4), (1, 8), (8, 1, 8)])
-def test_force_balanced_rejects_shapes(shape: tuple[int, ...]) -> None:
+def test_force_balanced_copula_rejects_shapes(shape: tuple[int, ...]) -> None:
     with pytest.raises(ValueError, match="shape"):
-        force_balanced_stresses(_rng(), shape, 0.3)
+        force_balanced_copula_stresses(_rng(), shape, 0.3)
 
 
 # --- random_thresholds -----------------------------------------------------------------------------
@@ -275,8 +277,10 @@ def test_random_thresholds_deterministic() -> None:
     [
         dict(dim=2, L=16, R=0.3),
         dict(dim=3, L=5, R=0.3),
-        dict(dim=2, L=9, R=0.7, variant="force_balanced"),
-        dict(dim=3, L=4, R=0.7, variant="force_balanced"),
+        dict(dim=2, L=9, R=0.7, variant="force_balanced_copula"),
+        dict(dim=3, L=4, R=0.7, variant="force_balanced_copula"),
+        dict(dim=2, L=9, R=0.2, variant="force_balanced"),
+        dict(dim=3, L=4, R=0.2, variant="force_balanced"),
         dict(dim=2, L=16, R=0.45, variant="random_thresholds", M=0.8),
     ],
 )
@@ -301,6 +305,9 @@ def test_initial_state_draw_order() -> None:
     assert np.array_equal(th, random_thresholds(rng, (12, 12), 1.2))
     p = SampleParams(dim=3, L=6, R=0.4, variant="force_balanced")
     assert np.array_equal(initial_state(p, _rng(9))[0], force_balanced_stresses(_rng(9), (6, 6, 6), 0.4))
+    p = SampleParams(dim=3, L=6, R=0.4, variant="force_balanced_copula")
+    assert np.array_equal(initial_state(p, _rng(9))[0],
+                          force_balanced_copula_stresses(_rng(9), (6, 6, 6), 0.4))
     p = SampleParams(dim=2, L=6, R=0.4)
     assert np.array_equal(initial_state(p, _rng(9))[0], standard_stresses(_rng(9), (6, 6), 0.4))
 
@@ -315,7 +322,7 @@ def test_initial_state_deterministic() -> None:
 
 
 @pytest.mark.parametrize("R", [0, -0.1, math.nan, math.inf, "0.3", True, None])
-@pytest.mark.parametrize("fn", [standard_stresses, force_balanced_stresses])
+@pytest.mark.parametrize("fn", [standard_stresses, force_balanced_stresses, force_balanced_copula_stresses])
 def test_invalid_R(fn, R) -> None:
     with pytest.raises(ValueError, match="R must"):
         fn(_rng(), (4, 4), R)

@@ -568,7 +568,7 @@ def test_variant_revision(tmp_path: Path) -> None:
     # Convention: a variant's revision > 0 joins the model part, so a result file written before the
     # force-balanced start or the random-threshold maxima changed is refused; standard keeps its hash.
     fb = _job(tmp_path, variant="force_balanced")
-    assert fb.model()["variant_revision"] == 1
+    assert fb.model()["variant_revision"] == 2
     ens = [{"dim": 2, "L": 8, "M": 1.0, "samples": 1}]
     rt = _job(tmp_path, _with(variant="random_thresholds", ensembles=ens))
     assert rt.model()["variant_revision"] == 2

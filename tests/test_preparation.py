@@ -152,10 +152,11 @@ def _digest(r: Result) -> str:
 
 
 # Measured with the code before the preparation's marks were reset (commit 5f8bb0b), sparse path (no FFT:
-# numpy and numba arithmetic only). A stable start has no relaxation, so the rule changes nothing there.
+# numpy and numba arithmetic only). A stable start has no relaxation, so the rule changes nothing there
+# (force_balanced_copula is the former force_balanced start, bitwise).
 STABLE_START_DIGESTS = {
     "standard": "d402810507f7cdef760307dfd4213646f6bddb95e4590ceb48a2fd3869a0a2b5",
-    "force_balanced": "d7c0eaa4313d7dab27ae1e4da5cd2fdf58cb17a7382d3e6c004c53814edc3973",
+    "force_balanced_copula": "d7c0eaa4313d7dab27ae1e4da5cd2fdf58cb17a7382d3e6c004c53814edc3973",
 }
 
 

@@ -20,22 +20,25 @@ from hpcepm.model.streams import task_streams
 
 
 def test_code() -> None:
-    # Convention: standard 0, force_balanced 1, random_thresholds 2 (spawn_key[0] of every task seed).
-    assert variants.codes() == {"standard": 0, "force_balanced": 1, "random_thresholds": 2}
-    names = [variants.by_code(c).name for c in (0, 1, 2)]
-    assert names == ["standard", "force_balanced", "random_thresholds"]
+    # Convention: standard 0, force_balanced 1, random_thresholds 2, force_balanced_copula 3 (spawn_key[0]
+    # of every task seed).
+    assert variants.codes() == {"standard": 0, "force_balanced": 1, "random_thresholds": 2,
+                                "force_balanced_copula": 3}
+    names = [variants.by_code(c).name for c in (0, 1, 2, 3)]
+    assert names == ["standard", "force_balanced", "random_thresholds", "force_balanced_copula"]
     with pytest.raises(ValueError, match="variant code"):
-        variants.by_code(3)
+        variants.by_code(4)
 
 
 def test_control() -> None:
     # Convention: control is R except for random_thresholds (M, at the fixed R 0.45 by default).
     assert {v.name: v.control for v in variants.DECLARED} == {
-        "standard": "R", "force_balanced": "R", "random_thresholds": "M"}
+        "standard": "R", "force_balanced": "R", "random_thresholds": "M", "force_balanced_copula": "R"}
     rt = variants.get("random_thresholds")
     assert rt.fixed_R == 0.45 == variants.DEFAULT_R_RANDOM_THRESHOLDS
     assert rt.renews_thresholds and not variants.get("standard").renews_thresholds
-    with pytest.raises(ValueError, match="must be one of standard, force_balanced, random_thresholds"):
+    with pytest.raises(ValueError, match="must be one of standard, force_balanced, random_thresholds, "
+                                         "force_balanced_copula"):
         variants.get("plain")
 
 
@@ -90,13 +93,13 @@ def test_new_variant_is_one_declaration(monkeypatch: pytest.MonkeyPatch, tmp_pat
 
 
 @pytest.mark.parametrize("R", [0.6, 1.0])
-def test_force_balanced_first_avalanche_is_ordinary(R: float) -> None:
+def test_force_balanced_copula_first_avalanche_is_ordinary(R: float) -> None:
     # The old clipped start put ~30% of the sites at |sigma| = 0.999: its first trigger set off an
     # avalanche of ~3000 of the 4096 sites (L = 64), and Delta n_max came at gamma < 0.002 in every sample.
     # Now the first avalanche is a few sites, as for the standard start, and the largest jump of n comes
     # at a finite strain.
     for seed in range(3):
-        p = SampleParams(dim=2, L=64, R=R, variant="force_balanced", gamma_max=0.8, dgamma=0.01,
+        p = SampleParams(dim=2, L=64, R=R, variant="force_balanced_copula", gamma_max=0.8, dgamma=0.01,
                          avalanches=True)
         sim = Simulation(p, seed)
         sim.advance()
@@ -145,10 +148,11 @@ def test_relaxation_recorded_alike_by_engine_and_reference():
 
 
 def test_revision() -> None:
-    # Convention: bumped when a variant's results change; force_balanced 1 (P0-copula start),
-    # random_thresholds 2 (1: the initial relaxation left out of the maxima; 2: and out of n), standard 0.
+    # Convention: bumped when a variant's results change; force_balanced 2 (1: P0-copula start; 2: the
+    # paper's start), random_thresholds 2 (1: the initial relaxation left out of the maxima; 2: and out of
+    # n), standard 0, force_balanced_copula 0 (a new name for force_balanced's revision-1 start).
     assert {v.name: v.revision for v in variants.DECLARED} == {
-        "standard": 0, "force_balanced": 1, "random_thresholds": 2}
+        "standard": 0, "force_balanced": 2, "random_thresholds": 2, "force_balanced_copula": 0}
 
 
 def test_yield_strain() -> None:

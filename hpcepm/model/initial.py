@@ -10,7 +10,10 @@ Standard start (`standard_stresses`): sigma_i iid with density on (-1, 1)
     Z(R)  = int_{-1}^{1} (1 - s^2) exp(-s^2 / (2 R^2)) ds
           = sqrt(2 pi) R (1 - R^2) erf(1 / (sqrt(2) R)) + 2 R^2 exp(-1 / (2 R^2)).
 
-Force-balanced start (`force_balanced_stresses`): one-site law P0(R), every line sum zero, |sigma| < 1.
+Force-balanced start (`force_balanced_stresses`, the paper's): one-site law N(0, R^2), every line sum
+zero, the elastic stress of a random plastic strain (sites beyond threshold relax at gamma = 0).
+Balanced copula start (`force_balanced_copula_stresses`): one-site law P0(R), every line sum zero,
+|sigma| < 1 (force balance alone, the standard start's one-site law).
 Random thresholds (`random_thresholds`): Normal(M, std^2) conditioned on > 0.
 """
 
@@ -23,15 +26,18 @@ from typing import Any
 
 import numpy as np
 
+from . import kernel
+
 # Proposal switch of `standard_stresses`: the Gaussian proposal accepts Z / (sqrt(2 pi) R), the
 # (1 - s^2) proposal accepts 3 Z / 4; they are equal at R = 4 / (3 sqrt(2 pi)).
 R_SWITCH = 4.0 / (3.0 * math.sqrt(2.0 * math.pi))
 # Sites are drawn in blocks of this many so that temporaries stay in cache and memory stays ~N doubles
 # for L = 4096 in 2D. Part of the sampling convention: changing it changes the draws.
 _BLOCK = 1 << 20
-# Force-balanced start (force_balanced_stresses): the P0 copula map is tabulated on FB_NODES + 1 points of
-# [-FB_U, FB_U] from a CDF integrated on FB_CDF_POINTS points; the line offsets take at most FB_MAX_SWEEPS
-# sweeps of FB_NEWTON_STEPS Newton steps per line family, until |line sum| <= FB_TOL (line size) mean|sigma|.
+# Balanced copula start (force_balanced_copula_stresses): the P0 copula map is tabulated on FB_NODES + 1
+# points of [-FB_U, FB_U] from a CDF integrated on FB_CDF_POINTS points; the line offsets take at most
+# FB_MAX_SWEEPS sweeps of FB_NEWTON_STEPS Newton steps per line family, until
+# |line sum| <= FB_TOL (line size) mean|sigma|.
 # Part of the sampling convention: changing them changes the states.
 FB_U = 8.0
 FB_NODES = 1 << 15
@@ -130,6 +136,58 @@ def _parabolic_proposal(rng: np.random.Generator, m: int, R: float) -> tuple[np.
 
 
 def force_balanced_stresses(rng: np.random.Generator, shape: Sequence[int], R: float) -> np.ndarray:
+    """The paper's force-balanced start (Rossi et al. 2022, SM "Force balance", after Popovic et al.
+    2018): the elastic stress of a random plastic strain, one-site law N(0, R^2), every line sum zero.
+
+    With eps_j ~ N(0, 1) iid (drawn in C order, one standard_normal call) and the propagator of kernel.py:
+
+        sigma = c (G' * eps),   Ghat'(q) = Ghat(q) for q != 0,   Ghat'(0) = 0,
+        c = R / sqrt(sum_r G'(r)^2) = R / sqrt((1/N) sum_q Ghat'(q)^2)
+
+    Conventions (each pinned by a test of the same name in tests/test_force_balanced.py):
+
+        one-site law    sigma_i ~ N(0, R^2) exactly, before any relaxation (a linear map of iid
+                        Gaussians: Var sigma_i = c^2 sum_r G'(r)^2 = R^2 at every site)
+        line sums       0 on every line, to round-off: rows and columns in 2D (sums over axis 1 and
+                        over axis 0), x- and y-planes in 3D (sums over axes (1, 2) and (0, 2)), the lines
+                        of force_balanced_copula. A line sum is a Fourier mode on the q_x (q_y) axis,
+                        where Ghat vanishes for q != 0 (kernel.py); Ghat'(0) = 0 removes the mean
+        spectrum        E|sigma_hat(q)|^2 = N c^2 Ghat'(q)^2 (sigma_hat(q) = sum_r sigma_r e^{-i q.r}):
+                        the two-point correlation is c^2 (G' * G')(r), the Eshelby quadrupole's
+
+    Why this construction (docs/MODEL.md, "Force-balanced start"): the SM draws each site's stress from
+    a Gaussian of std R with "an additional random operation" (Popovic et al.) that keeps every row and
+    column sum equal. The operation is random local plastic strain redistributed by the propagator; many
+    independent events at every site sum to G * eps with Gaussian eps (the central limit theorem, for
+    any law of the events), a stress field an elastic medium can hold: what a prepared amorphous state
+    is. The Gaussian limit taken at once (one FFT) makes the one-site law exactly N(0, R^2), as the SM
+    states. Random quadrupolar kicks also balance every line, but correlate the field as a lattice
+    quadrupole, not as the Eshelby field that the dynamics itself builds.
+
+    Sites with |sigma| > 1 (thresholds 1) are unstable: the engine relaxes them at gamma = 0 as the end of
+    the preparation (observables.py, "initial relaxation"; dn_initial, dsig_initial). Shape: (L,)*D with
+    D = 2 or 3, L >= kernel.MIN_L. numpy's FFT makes the values bitwise reproducible for one numpy build
+    (not across builds, unlike standard_stresses).
+    """
+    shape = _check_shape(shape)
+    _check_rng(rng)
+    R = _check_R(R)
+    if len(shape) not in (2, 3) or len(set(shape)) != 1 or shape[0] < kernel.MIN_L:
+        raise ValueError(f"shape must be (L,)*D with D = 2 or 3 and L >= {kernel.MIN_L} for "
+                         f"force_balanced_stresses, got {shape!r}")
+    dim, L = len(shape), shape[0]
+    axes = tuple(range(dim))
+    eps = rng.standard_normal(shape)
+    ghat = np.array(kernel.make_kernel(dim, L).ghat)  # rfftn half-spectrum, real; a writable copy
+    # Ghat(0) = -1 would shift every site by -mean(eps), and with it every line sum.
+    ghat.flat[0] = 0.0
+    g = np.fft.irfftn(ghat, s=shape, axes=axes)
+    ghat *= R / math.sqrt(float(np.sum(g * g)))
+    sigma = np.fft.irfftn(np.fft.rfftn(eps, axes=axes) * ghat, s=shape, axes=axes)
+    return np.ascontiguousarray(sigma, dtype=np.float64)
+
+
+def force_balanced_copula_stresses(rng: np.random.Generator, shape: Sequence[int], R: float) -> np.ndarray:
     """Stresses with the one-site law P0(R) of the standard start and every line sum zero, all strictly
     inside (-1, 1): a balanced Gaussian copula (a procedure on a Gaussian field, in the spirit of
     Popovic et al.'s force-balanced starts).
@@ -151,7 +209,8 @@ def force_balanced_stresses(rng: np.random.Generator, shape: Sequence[int], R: f
     sum is below FB_TOL * (line size) * mean|sigma|. For a linear T (small R) this is sigma = R c P z,
     P the double centering x - m_x - m_y + mean(x), the Gaussian field made to balance exactly.
 
-    Why this law and not 'Gaussian of std R' (docs/MODEL.md, "force-balanced start"): no law on (-1, 1)
+    Variant force_balanced_copula (it was force_balanced up to its revision 1; the paper's start is now
+    force_balanced_stresses). Why this law and not 'Gaussian of std R' (docs/MODEL.md): no law on (-1, 1)
     has std R for R >= 1, a symmetric unimodal one has std <= 1/sqrt(3) (a mixture of uniforms), and
     any law with std near R close to 1 piles sites at |sigma| ~ 1, which is what broke the first trigger
     of the former clipped construction (its largest jump of n at gamma < 0.001 at R = 0.6 and 1). A
@@ -169,9 +228,10 @@ def force_balanced_stresses(rng: np.random.Generator, shape: Sequence[int], R: f
     _check_rng(rng)
     R = _check_R(R)
     if len(shape) not in (2, 3):
-        raise ValueError(f"shape must have 2 or 3 axes for force_balanced_stresses, got {shape!r}")
+        raise ValueError(f"shape must have 2 or 3 axes for force_balanced_copula_stresses, got {shape!r}")
     if min(shape[:2]) < 2:
-        raise ValueError(f"shape must have x and y sizes >= 2 for force_balanced_stresses, got {shape!r}")
+        raise ValueError(f"shape must have x and y sizes >= 2 for force_balanced_copula_stresses, "
+                         f"got {shape!r}")
     z = rng.standard_normal(shape)
     n_sites = math.prod(shape)
     z *= 1.0 / math.sqrt(1.0 - (shape[0] + shape[1] - 1) / n_sites)
@@ -195,8 +255,8 @@ def force_balanced_stresses(rng: np.random.Generator, shape: Sequence[int], R: f
         # Converged; or, after FB_FLOOR_SWEEPS, stuck at the rounding floor of a tiny lattice's sums.
         if max(res) <= FB_TOL or (sweep >= FB_FLOOR_SWEEPS and max(res) <= 16.0 * FB_TOL):
             return np.ascontiguousarray(x)
-    raise RuntimeError(f"force_balanced_stresses: line sums did not converge in {FB_MAX_SWEEPS} sweeps "
-                       f"(R={R}, shape={shape}, relative residual {max(res):.3g})")
+    raise RuntimeError(f"force_balanced_copula_stresses: line sums did not converge in {FB_MAX_SWEEPS} "
+                       f"sweeps (R={R}, shape={shape}, relative residual {max(res):.3g})")
 
 
 @functools.lru_cache(maxsize=32)
@@ -269,8 +329,16 @@ def standard_start(rng: np.random.Generator, shape: tuple[int, ...], R: float,
 
 def force_balanced_start(rng: np.random.Generator, shape: tuple[int, ...], R: float,
                          M: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Variant force_balanced: sigma from force_balanced_stresses, thresholds 1 (M unused)."""
+    """Variant force_balanced: sigma from force_balanced_stresses (the paper's: N(0, R^2), balanced),
+    thresholds 1 (M unused); the sites with |sigma| > 1 relax at gamma = 0."""
     return force_balanced_stresses(rng, shape, R), np.ones(shape, dtype=np.float64)
+
+
+def force_balanced_copula_start(rng: np.random.Generator, shape: tuple[int, ...], R: float,
+                                M: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Variant force_balanced_copula: sigma from force_balanced_copula_stresses (P0(R), balanced),
+    thresholds 1 (M unused)."""
+    return force_balanced_copula_stresses(rng, shape, R), np.ones(shape, dtype=np.float64)
 
 
 def random_thresholds_start(rng: np.random.Generator, shape: tuple[int, ...], R: float,

@@ -9,8 +9,8 @@ store (the code) and the analysis (the control axis). Adding a variant is one `V
 Conventions (each pinned by a test of the same name in tests/test_variants.py):
 
     code        spawn_key[0] of every task seed and the store's variant code:
-                standard 0, force_balanced 1, random_thresholds 2. Never renumbered: a new code would
-                change every existing task's seed, hence its result.
+                standard 0, force_balanced 1, random_thresholds 2, force_balanced_copula 3. Never
+                renumbered: a new code would change every existing task's seed, hence its result.
     control     the parameter an ensemble scans: 'R' (disorder strength of the initial stresses) or 'M'
                 (mean initial threshold, at one fixed R per ensemble; default fixed_R, 0.45 for
                 random_thresholds)
@@ -19,8 +19,10 @@ Conventions (each pinned by a test of the same name in tests/test_variants.py):
     revision    bumped when a change alters the results of existing tasks of the variant (a new start,
                 an observable redefined); job files put it in the model hash when > 0, so a result file
                 of an older revision is refused instead of mixed (force_balanced 1: the P0-copula start;
-                random_thresholds 1: the initial relaxation left out of the maxima; 2: and out of n,
-                which counts from the end of the preparation)
+                2: the paper's start, N(0, R^2) balanced by a random plastic strain, the P0-copula start
+                now force_balanced_copula, revision 0 as a new name; random_thresholds 1: the initial
+                relaxation left out of the maxima; 2: and out of n, which counts from the end of the
+                preparation)
     yield strain the measured mean strain of the largest jump of n, per D, against the axis x (brittle =
                 small x); job validation warns when gamma_max is below it at the job's most brittle x
 """
@@ -89,7 +91,9 @@ _YIELD_STANDARD = {
     3: ((0.0, 1.0), (0.05, 0.85), (0.1, 0.75), (0.15, 0.69), (0.2, 0.65), (0.3, 0.62), (0.45, 0.72),
         (0.6, 0.70), (0.8, 0.69), (1.0, 0.76)),
 }
-_YIELD_FORCE_BALANCED = {
+# Measured with the P0-copula start (force_balanced revision 1, now force_balanced_copula); the paper's
+# force_balanced start (revision 2) is not measured yet, so job validation gives it no yield warning.
+_YIELD_FORCE_BALANCED_COPULA = {
     2: ((0.0, 1.0), (0.05, 0.82), (0.1, 0.69), (0.15, 0.61), (0.2, 0.56), (0.3, 0.52), (0.45, 0.46),
         (0.6, 0.45), (0.8, 0.41), (1.0, 0.49)),
     3: ((0.0, 1.0), (0.05, 0.86), (0.1, 0.75), (0.15, 0.69), (0.2, 0.66), (0.3, 0.65), (0.45, 0.69),
@@ -109,16 +113,24 @@ DECLARED: tuple[Variant, ...] = (
         start=initial.standard_start, yield_strain=_YIELD_STANDARD,
     ),
     Variant(
-        name="force_balanced", code=1, control="R", revision=1,
-        description="stresses with the one-site law P0(R) and equal sums on every row and column "
-                    "(2D) or x- and y-plane (3D), all strictly inside (-1, 1); thresholds 1",
-        start=initial.force_balanced_start, yield_strain=_YIELD_FORCE_BALANCED,
+        name="force_balanced", code=1, control="R", revision=2,
+        description="the paper's start: stresses N(0, R^2) per site, the elastic stress of a random "
+                    "plastic strain, zero sum on every row and column (2D) or x- and y-plane (3D); "
+                    "thresholds 1, the sites beyond them relaxed at gamma = 0",
+        start=initial.force_balanced_start,
     ),
     Variant(
         name="random_thresholds", code=2, control="M", fixed_R=0.45, revision=2,
         description="P0(R) stresses (R fixed, 0.45 by default), thresholds Normal(M, 0.01), "
                     "redrawn Normal(1, 0.01) at every yield",
         start=initial.random_thresholds_start, renews_thresholds=True, yield_strain=_YIELD_RANDOM_THRESHOLDS,
+    ),
+    Variant(
+        name="force_balanced_copula", code=3, control="R",
+        description="stresses with the one-site law P0(R) and zero sum on every row and column "
+                    "(2D) or x- and y-plane (3D), all strictly inside (-1, 1); thresholds 1 "
+                    "(force balance alone: the standard start's one-site law)",
+        start=initial.force_balanced_copula_start, yield_strain=_YIELD_FORCE_BALANCED_COPULA,
     ),
 )  # fmt: skip
 
