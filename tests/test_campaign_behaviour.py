@@ -279,28 +279,37 @@ def test_extension_by_new_L_keeps_old_rows_and_stores_what_the_engine_returns(tm
 
 def test_kill9_during_extension_leaves_the_old_file(tmp_path):
     """An extension works on a copy, <output>.tmp-extend, renamed over the original when complete: a kill -9
-    while the copy exists leaves the original byte for byte; the rerun removes the copy and extends."""
+    while the copy exists leaves the original byte for byte; the rerun removes the copy and extends. The
+    window is made, not caught: the campaign (tests/fault_inject.py) stops itself (SIGSTOP) right after its
+    first write into the copy, so the kill lands there however fast or loaded the machine is."""
     base = {"name": "ext", "seed": 5, "gamma_max": 0.3, "dgamma": 0.0001, "threads": 1, "extra": "",
-            "R": "[0.4]", "samples": 150}  # 3001 grid strains: a ~7 MB file, copied in tens of ms
+            "R": "[0.4]", "samples": 150}  # 3001 grid strains: a ~7 MB file, written in several blocks
     job = write_job(tmp_path, L="[4]", output="out.h5", **base)
     ok(mh.run_campaign(None, str(job)))
     out, tmp = tmp_path / "out.h5", tmp_path / "out.h5.tmp-extend"
     original = out.read_bytes()
     write_job(tmp_path, L="[4, 5]", output="out.h5", **base)
-    for attempt in range(5):  # the copy must be caught in the act; retry if it was too quick
-        log = tmp_path / f"ext{attempt}.log"
-        proc = mh.start_campaign(None, str(job), log=log)
-        while proc.poll() is None and not tmp.exists():
-            time.sleep(0.0005)
+    marker, log = tmp_path / "stopped-in-copy", tmp_path / "ext.log"
+    rules = [{"call": "write", "path": r"/out\.h5\.tmp-extend$", "times": 1, "do": "stop",
+              "marker": str(marker)}]
+    e = mh.env(HPCEPM_INJECT=json.dumps(rules), HPCEPM_INJECT_LOG=str(tmp_path / "inject.log"))
+    e["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parent), e["PYTHONPATH"]])
+    with open(log, "w") as fh:
+        cmd = [sys.executable, "-m", "fault_inject", "hpcepm.cli.campaign", str(job)]
+        proc = subprocess.Popen(cmd, env=e, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
+                                cwd=mh.REPO)
+    try:
+        deadline = time.monotonic() + 300  # a hang guard only: the process stops itself or exits
+        while proc.poll() is None and not marker.exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert marker.exists() and proc.poll() is None, log.read_text()
+        assert tmp.exists() and 0 < tmp.stat().st_size
+    finally:
         mh.kill_all(proc, signal.SIGKILL)
         mh.wait_gone(proc)
-        if tmp.exists():
-            break
-        assert "new task(s)" not in log.read_text()
-        out.write_bytes(original)  # extended before we saw it: start again from the old file
-    else:
-        pytest.fail("never caught the extension copy")
-    assert out.read_bytes() == original
+    assert (tmp_path / "inject.log").read_text().split()[1:3] == ["write", "stop"]
+    assert "new task(s)" not in log.read_text()
+    assert tmp.exists() and out.read_bytes() == original
     log = ok(mh.run_campaign(None, str(job)))
     assert "left by an interrupted run" in log and "by 150 new task(s)" in log
     assert not tmp.exists()

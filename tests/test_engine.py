@@ -274,10 +274,12 @@ def test_gamma_max_zero_records_only_the_start():
 
 
 # Flow stress of 2D L = 16, R = 0.3: the mean over gamma in [5, 10] of sigma(gamma), averaged over seeds
-# 0..7, measured 0.3511 with a standard error of 0.0071 (hpcepm 0.1 and this engine agree to 1e-12). It
-# depends on R even at gamma = 10 (the kernel conserves the initial row/column mean differences), so it
-# is pinned for this R only.
-FLOW_STRESS_L16_R03 = 0.3511
+# 10000..11599, measured 0.3510 with a standard error of 0.00053 (sample sd 0.0212; seeds 0..7 gave 0.3511
+# +- 0.0071, hpcepm 0.1 and this engine agree to 1e-12). It depends on R even at gamma = 10 (the kernel
+# conserves the initial row/column mean differences), so it is pinned for this R only. The test recomputes
+# it on other seeds (100..115), so the comparison is between two independent estimates.
+FLOW_STRESS_L16_R03 = 0.3510
+FLOW_STRESS_L16_R03_SE = 0.00053
 
 
 def test_gamma_max_ten():
@@ -289,10 +291,12 @@ def test_gamma_max_ten():
     assert checked[0] >= r.counters["triggers"] > 50  # every avalanche ended stable
     assert r.residual_mean_stress < 1e-10 and r.residual_line_means < 1e-10
     p16 = P(L=16, gamma_max=10.0, dgamma=0.1)
-    flow = np.array([run(p16, seed).sigma[p16.grid >= 5.0].mean() for seed in range(8)])
+    flow = np.array([run(p16, seed).sigma[p16.grid >= 5.0].mean() for seed in range(100, 116)])
     se = flow.std(ddof=1) / math.sqrt(flow.size)
-    assert se < 0.015  # the bound below has power: 4 SE ~ 0.03
-    assert abs(flow.mean() - FLOW_STRESS_L16_R03) < 4 * se, (flow.mean(), se)
+    assert se < 0.01  # the bound below has power: 4 SE ~ 0.02 (6 % of the flow stress)
+    # independent estimates: 4 SE of their difference (groups of 8 of the 1600 seeds: |z| <= 2.55, sd 0.74)
+    diff_se = math.hypot(se, FLOW_STRESS_L16_R03_SE)
+    assert abs(flow.mean() - FLOW_STRESS_L16_R03) < 4 * diff_se, (flow.mean(), se)
 
 
 @pytest.mark.parametrize("M", [0.6, 0.8, 1.0, 1.5, 2.0])

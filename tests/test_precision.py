@@ -5,6 +5,7 @@ ensemble (benchmarks/precision.py runs the large one)."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 
 import numpy as np
@@ -91,18 +92,51 @@ def test_float32_numba_loop_is_bitwise_the_python_loop():
     assert fast.result().counters == slow.result().counters
 
 
+# |z| limit of the independent comparison below: float64 on seed 0 against float32 on seeds 1..6 (40 samples,
+# R 0.2 and 0.5, 2D L 32 and 3D L 8) gave max |z| over the four statistics 0.73 .. 2.34 (24 comparisons);
+# for four roughly normal z, P(max |z| > 3) ~ 1 %. The test uses float32 seed 7.
+Z_INDEPENDENT = 3.0
+
+
 @pytest.mark.parametrize(("dim", "L"), [(2, 32), (3, 8)])
 def test_float32_statistics_agree_with_float64_on_a_small_ensemble(dim, L):
-    """40 samples per R on the same seeds: <Delta n_max>, <Delta sigma_max> and chi_dis of both within
-    2 combined standard errors, and most samples' Delta n_max identical."""
+    """40 samples per R. Same seeds (paired): most samples' Delta n_max identical. Independent seeds (float32
+    on seed 7, float64 on seed 0): <Delta n_max>, <Delta sigma_max> and chi_dis of both within Z_INDEPENDENT
+    combined standard errors (with shared seeds z ~ 0 by construction, so that is no test)."""
     for ri, R in enumerate((0.2, 0.5)):
-        ens = {prec: run_ensemble(SampleParams(dim, L, R, gamma_max=1.0, precision=prec), 0, ri, 40)
-               for prec in ("float64", "float32")}
-        c = compare(ens["float64"], ens["float32"], L**dim, bootstrap=200, seed=ri)
-        assert c["max_abs_z"] <= 2.0, c
-        assert c["same_dn_max"] >= 0.8, c
-        assert c["res_mean32"] < 1e-6 and c["res_mean64"] < 1e-13
+        def ens(prec, seed, R=R, ri=ri):
+            return run_ensemble(SampleParams(dim, L, R, gamma_max=1.0, precision=prec), seed, ri, 40)
+
+        e64, e32_paired, e32 = ens("float64", 0), ens("float32", 0), ens("float32", 7)
+        paired = compare(e64, e32_paired, L**dim, bootstrap=200, seed=ri)
+        assert paired["same_dn_max"] >= 0.8, paired
+        assert paired["res_mean32"] < 1e-6 and paired["res_mean64"] < 1e-13
+        c = compare(e64, e32, L**dim, bootstrap=200, seed=ri)
+        assert c["same_dn_max"] < 0.5, c  # other seeds: other samples
+        assert c["max_abs_z"] <= Z_INDEPENDENT, c
+        assert c["res_mean32"] < 1e-6
         assert math.isfinite(c["dsig_max"]["mean32"])
+
+
+def test_float32_result_is_pinned():
+    """One small float32 sample's numbers, measured at the commit that added this test: a change of float32
+    arithmetic (rounding order, a float64 intermediate, the kernel's dtype) changes them. An intended change
+    re-measures them here."""
+    p = SampleParams(dim=2, L=16, R=0.3, gamma_max=1.0, precision="float32", avalanches=True)
+    sim = Simulation(p, 11, switch=8)  # FFT steps too
+    sim.advance()
+    r = sim.result()
+    assert r.counters["fft_steps"] > 0 and r.counters["sparse_steps"] > 0
+    assert (r.dn_max, r.dsig_max.hex()) == PINNED32[:2], (r.dn_max, r.dsig_max.hex())
+    assert r.counters == PINNED32[2], r.counters
+    state = sim.s.tobytes() + sim.th.tobytes() + r.sigma.tobytes() + r.n.tobytes()
+    digest = hashlib.sha256(state).hexdigest()
+    assert digest == PINNED32[3], digest
+
+
+PINNED32 = (0.4375, "0x1.6791fb37060c4p-3",
+            {"triggers": 26, "steps": 83, "events": 256, "fft_steps": 8, "sparse_steps": 75},
+            "511d5129dd2aad130d807cd91ea0bcaafc3160e0b0e21677219211fccf1825ce")
 
 
 def test_float32_refused_above_float32_max_n(tmp_path):
