@@ -38,9 +38,11 @@ def test_model_hash_follows_the_model_sources():
     assert _numba._cache_dir().endswith(os.sep + _numba.model_hash())
 
 
-def test_warm_cache_says_nothing(monkeypatch):
-    """With this version's stamp in the cache, compile_kernels only loads (returns None, logs nothing)."""
-    _numba.mark_compiled()  # this process has loaded (hence compiled) the kernels through the suite
+def test_warm_cache_says_nothing():
+    """Once compile_kernels has run (compiling and stamping if this version's cache was cold), the next
+    call only loads: it returns None and logs nothing."""
+    warmup.compile_kernels()
+    assert _numba.kernels_compiled()
     said: list[str] = []
     assert warmup.compile_kernels(log=said.append) is None and said == []
 
