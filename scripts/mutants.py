@@ -26,7 +26,7 @@ AVAL = ("        if result.avalanches is not None:\n"
         "            save_avalanches(self.path, key, result.avalanches)\n")
 STATUS_DONE = '        self._put(STATUS.path, row, DONE, f"status of {key_str(key)}")\n'
 
-# name, file, old, new, tests (pytest node ids or -k expressions after "-k ")
+# name, file, old, new, tests (pytest node ids: the control runs them all at once, so no -k expressions)
 MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
     (
         "stop rule strict",
@@ -199,7 +199,7 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
         "hpcepm/results/hdf5.py",
         AVAL + STATUS_DONE,
         STATUS_DONE + AVAL,
-        ["-k", "avalanche_list_fault", "tests/test_storage_injected.py"],
+        ["tests/test_storage_injected.py::test_avalanche_list_fault_keeps_status_not_done"],
     ),
     (
         "partial last sparse chunk dropped",

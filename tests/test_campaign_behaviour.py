@@ -397,12 +397,23 @@ def test_warning_when_fewer_cores_than_threads(tmp_path):
 @pytest.mark.slow
 def test_master_aborts_after_the_stop_grace(tmp_path):
     """A worker that does not answer the stop (here: SIGSTOPped) makes the master abort the MPI job
-    120 s after the signal (STOP_GRACE_S) with exit code 3 and a log line naming it; the file stays
-    readable."""
+    STOP_GRACE_S after the signal with exit code 3 and a log line naming it; the file stays readable.
+    The run is started through tests/fault_inject.py (no rules) only to set a grace of GRACE s in the
+    ranks, so the test waits seconds, not the production 120 s, which is pinned apart."""
+    from hpcepm.campaign import scheduler
+
+    assert scheduler.STOP_GRACE_S == 120.0
+    grace = 8.0
     job = write_job(tmp_path, output="out.h5", **dict(CHAIN, samples=2, gamma_max=40.0))
     out = tmp_path / "out.h5"
     log = tmp_path / "run.log"
-    proc = mh.start_campaign(2, str(job), log=log)
+    e = mh.env(HPCEPM_INJECT_SET=json.dumps({"hpcepm.campaign.scheduler.STOP_GRACE_S": grace}))
+    e["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parent), e["PYTHONPATH"]])
+    cmd = ["mpirun", "-n", "2", "--bind-to", "none", sys.executable, "-m", "fault_inject",
+           "hpcepm.cli.campaign", str(job)]
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(cmd, env=e, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
+                                cwd=mh.REPO)
     wait_until(lambda: (column(out, "tasks/attempts") >= 1).sum() == 1, proc, "a task running")
     ranks = {}
     for p in mh.rank_pids(proc):
@@ -419,7 +430,7 @@ def test_master_aborts_after_the_stop_grace(tmp_path):
         mh.wait_gone(proc)
     took = time.monotonic() - t0
     text = log.read_text()
-    assert re.search(r"workers \[1\] did not stop within 120 s: aborting", text), text
-    assert 115 < took < 180 and rc == EXIT_INTERRUPTED, (took, rc)
+    assert re.search(r"workers \[1\] did not stop within 8 s: aborting", text), text
+    assert grace - 1 < took < grace + 60 and rc == EXIT_INTERRUPTED, (took, rc)
     lines = status_of(out)  # the file survives the abort: it opens and lists every task
     assert [ln.split()[:2] for ln in lines if ln.split()[:1] == ["all"]] == [["all", "2"]], lines
