@@ -92,18 +92,15 @@ def main(argv: list[str] | None = None) -> int:
                     rows.append({"D": dim, "L": L, "gamma": gamma, **b})
                     print(f"{dim:>2} {L:>5} {gamma:>5.2f} " + " ".join(f"{v:>11.3e}" for v in b.values()),
                           flush=True)
-        if a.json:
-            with open(a.json, "w") as f:
-                json.dump(rows, f, indent=1)
-        return 0
-    print(f"{'D':>2} {'L':>5} {'gamma':>5} {'float32 bias':>13} {'float64 bias':>13}")
-    for dim, Ls in SHAPES.items():
-        for L in Ls:
-            for gamma in GAMMAS:
-                b32 = bias(dim, L, gamma, a.events, np.float32)
-                b64 = bias(dim, L, gamma, a.events, np.float64) if L == Ls[0] else float("nan")
-                rows.append({"D": dim, "L": L, "gamma": gamma, "float32": b32, "float64": b64})
-                print(f"{dim:>2} {L:>5} {gamma:>5.2f} {b32:>13.3e} {b64:>13.3e}", flush=True)
+    else:
+        print(f"{'D':>2} {'L':>5} {'gamma':>5} {'float32 bias':>13} {'float64 bias':>13}")
+        for dim, Ls in SHAPES.items():
+            for L in Ls:
+                for gamma in GAMMAS:
+                    b32 = bias(dim, L, gamma, a.events, np.float32)
+                    b64 = bias(dim, L, gamma, a.events, np.float64) if L == Ls[0] else float("nan")
+                    rows.append({"D": dim, "L": L, "gamma": gamma, "float32": b32, "float64": b64})
+                    print(f"{dim:>2} {L:>5} {gamma:>5.2f} {b32:>13.3e} {b64:>13.3e}", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -6,17 +6,17 @@ Seeds 7001.. and 8001.. are used by no constant of the package (no table was mea
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 
 import numpy as np
 import pytest
+from result_digest import result_digest
 from scipy import stats
 
 from hpcepm.model import kernel
 from hpcepm.model.engine import Simulation
 from hpcepm.model.initial import force_balanced_copula_stresses, force_balanced_stresses, initial_state
-from hpcepm.model.sample import Result, SampleParams
+from hpcepm.model.sample import SampleParams
 from hpcepm.model.streams import task_streams
 
 
@@ -157,13 +157,6 @@ def test_copula_start_bitwise(seed: int, shape: tuple[int, ...], R: float, diges
     assert hashlib.sha256(x.tobytes()).hexdigest() == digest
 
 
-def _digest(r: Result) -> str:
-    h = hashlib.sha256()
-    for a in (r.sigma, r.n, np.array([r.dsig_max, r.dn_max, r.gamma_at_dn_max, r.gamma_at_dsig_max,
-                                      r.dn_initial, r.dsig_initial]), r.avalanches, r.snapshot_counts):
-        h.update(np.ascontiguousarray(a).tobytes())
-    h.update(json.dumps(r.counters, sort_keys=True).encode())
-    return h.hexdigest()
 
 
 def test_copula_run_bitwise() -> None:
@@ -173,7 +166,7 @@ def test_copula_run_bitwise() -> None:
     sim.advance()
     r = sim.result()
     assert r.dn_initial == 0.0 and r.counters["fft_steps"] == 0
-    assert _digest(r) == COPULA_RUN_DIGEST
+    assert result_digest(r) == COPULA_RUN_DIGEST
 
 
 # --- inputs ---------------------------------------------------------------------------------------------

@@ -4,16 +4,14 @@ snapshots and the dn_final stop count the yields of AQS steps only; a stable sta
 
 from __future__ import annotations
 
-import hashlib
-import json
-
 import numpy as np
 import pytest
+from result_digest import result_digest
 
 from hpcepm.model import stops
 from hpcepm.model.engine import Simulation
 from hpcepm.model.reference import ReferenceSimulation
-from hpcepm.model.sample import Result, SampleParams
+from hpcepm.model.sample import SampleParams
 
 
 def _fill(ever: np.ndarray) -> int:
@@ -142,13 +140,6 @@ def test_dn_final_stop_exact_under_the_new_counting():
     assert moved > 0
 
 
-def _digest(r: Result) -> str:
-    h = hashlib.sha256()
-    for a in (r.sigma, r.n, np.array([r.dsig_max, r.dn_max, r.gamma_at_dn_max, r.gamma_at_dsig_max,
-                                      r.dn_initial, r.dsig_initial]), r.avalanches, r.snapshot_counts):
-        h.update(np.ascontiguousarray(a).tobytes())
-    h.update(json.dumps(r.counters, sort_keys=True).encode())
-    return h.hexdigest()
 
 
 # Measured with the code before the preparation's marks were reset (commit 5f8bb0b), sparse path (no FFT:
@@ -168,4 +159,4 @@ def test_stable_start_unchanged_bitwise(variant):
     sim.advance()
     r = sim.result()
     assert r.dn_initial == 0.0 and r.counters["fft_steps"] == 0
-    assert _digest(r) == STABLE_START_DIGESTS[variant]
+    assert result_digest(r) == STABLE_START_DIGESTS[variant]

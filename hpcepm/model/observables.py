@@ -32,7 +32,7 @@ first avalanche attaining them; with no avalanche at all they stay NaN. The maxi
                         and a snapshot's per-site counts are the events of AQS steps only, so n at a
                         snapshot strain is the line fill of (snapshot counts > 0). Applied to every
                         relaxation at strain 0 (any variant, a state given by hand); a stable start
-                        (standard, force_balanced) has none, so nothing changes there.
+                        (standard, force_balanced_copula) has none, so nothing changes there.
 
 Why (docs/MODEL.md): at M = 0.8 the relaxation at gamma = 0 was the largest jump of n in 88% of the samples
 at L = 64 and in all of them at L = 128, so Delta n_max measured the preparation, not the yielding, and

@@ -197,7 +197,8 @@ class Propagator:
         self._nch = -(-units // self._chrows)
         self._counts = np.zeros(self._nch, dtype=np.int64)
         self._dummy_f = np.zeros(1, dtype=self.dtype)
-        # > 0: every threshold equals this value (standard, force_balanced): the adds do not read th.
+        # > 0: every threshold equals this value (1 in every variant but random_thresholds): the adds do not
+        # read th.
         # Set by the engine, which knows its thresholds never change; results are the same bits.
         self.uniform_threshold = 0.0
         self._dummy_i = np.zeros(1, dtype=np.int64)

@@ -50,8 +50,9 @@ def precision_refusal(dim: int, L: int, precision: str) -> str:
 class SampleParams:
     """Parameters of one AQS sample. Invalid values raise ValueError naming the parameter.
 
-    variant: a name declared in variants.py (standard, force_balanced, random_thresholds); M is required
-    (finite, > 0) for a variant whose control parameter is M, and must be None for the others.
+    variant: a name declared in variants.py (standard, force_balanced, random_thresholds,
+    force_balanced_copula); M is required (finite, > 0) for a variant whose control parameter is M, and
+    must be None for the others.
     threads: cores the engine uses (sparse and FFT steps); not part of the model: every thread count
     gives bitwise the same result.
     precision: 'float64', or 'float32' for the stress field, thresholds, kernel and FFTs (half the
