@@ -17,7 +17,7 @@ import math
 import numpy as np
 import pytest
 
-from hpcepm.analysis.reader import Campaign
+from hpcepm.analysis.reader import CampaignData
 from hpcepm.analysis.stats import bootstrap_rng, bootstrap_variances, obs_stats, point_table
 
 B = 4000
@@ -76,12 +76,12 @@ def test_error_equals_the_exact_bootstrap(x):
     assert s.chi_err == pytest.approx(100 * s.var_err, rel=1e-12)
 
 
-def _campaign(samples: dict[tuple[int, float], list[tuple[float, float]]]) -> Campaign:
-    """A Campaign of done tasks: per (L, R), the (dn_max, dsig_max) of its samples."""
+def _campaign(samples: dict[tuple[int, float], list[tuple[float, float]]]) -> CampaignData:
+    """A CampaignData of done tasks: per (L, R), the (dn_max, dsig_max) of its samples."""
     rows = [(L, R, i, dn, ds) for (L, R), xs in samples.items() for i, (dn, ds) in enumerate(xs)]
     n, K = len(rows), 3
     col = np.array
-    return Campaign(
+    return CampaignData(
         paths=["synthetic"], job_hash="0" * 64, job_name="t", variant="standard", gamma=np.linspace(0, 1, K),
         dim=np.full(n, 2), L=col([r[0] for r in rows]), R=col([r[1] for r in rows]), M=np.full(n, np.nan),
         sample=col([r[2] for r in rows]), status=np.ones(n, dtype=np.int64), cpu_s=np.ones(n),

@@ -4,7 +4,7 @@ The demonstration: a test-only observable, the final macroscopic stress sigma_en
 gamma_max, is added by *nothing but* its declaration and its computation from the finished engine state
 (`SIGMA_END` below, registered for this process). A real campaign (hpcepm-campaign's main, in-process,
 one process) then stores it, two shards of the job merge with it, and the analysis reader exposes it in
-Campaign.columns; the values equal an independent computation from the engine.
+CampaignData.columns; the values equal an independent computation from the engine.
 """
 
 from __future__ import annotations

@@ -32,8 +32,8 @@ import numpy as np
 
 from ..model import variants
 from .peaks import peak_with_errors
-from .reader import Campaign
-from .stats import Point, bootstrap_rng, bootstrap_variances
+from .reader import CampaignData
+from .stats import PointStats, bootstrap_rng, bootstrap_variances
 
 MIN_SAMPLES_RELIABLE = 100
 SLOPE_TOLERANCE = 0.25  # |slope + 1/2| above which the t^-1/2 projection is flagged
@@ -100,7 +100,7 @@ def unreliable_reason(n: int, slope: float) -> str:
     return "; ".join(why)
 
 
-def point_cost(c: Campaign, p: Point, target: float, bootstrap: int, seed: int) -> PointCost:
+def point_cost(c: CampaignData, p: PointStats, target: float, bootstrap: int, seed: int) -> PointCost:
     """Error-vs-CPU curve and projection of one point (rules in the module docstring)."""
     if not (target > 0 and math.isfinite(target)):
         raise ValueError(f"target_error must be a finite number > 0, got {target}")
@@ -157,7 +157,7 @@ class PeakCost:
     x_c: PeakProjection = field(repr=False)
 
 
-def peak_cost(c: Campaign, points: list[Point], target: float, target_x: float, bootstrap: int,
+def peak_cost(c: CampaignData, points: list[PointStats], target: float, target_x: float, bootstrap: int,
               seed: int) -> PeakCost | None:
     """Error of the chi_dis(dn_max) peak's height and position against CPU time for one L (module doc);
     None when the L has fewer than 3 points with 2 samples."""

@@ -17,7 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from .pipeline import Analysis, DimResult, LResult  # noqa: E402
-from .stats import Point, control_value  # noqa: E402
+from .stats import PointStats, control_value  # noqa: E402
 
 FIG_INCHES = (8.0, 6.0)
 FIG_DPI = 100
@@ -199,7 +199,7 @@ def fig_rc_ro(a: Analysis, dr: DimResult, out: Path, name: str = "dn_max") -> st
     return _save(fig, out, f"rc_ro_D{dr.dim}.png")
 
 
-def _largest_L_done(dr: DimResult) -> tuple[LResult, list[Point]]:
+def _largest_L_done(dr: DimResult) -> tuple[LResult, list[PointStats]]:
     """The largest L of the dimension and its points with at least one sample done."""
     lr = dr.Ls[-1]
     return lr, [p for p in lr.points if p.n_done >= 1]

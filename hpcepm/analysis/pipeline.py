@@ -1,4 +1,4 @@
-"""The analysis chain on one Campaign: points -> per-L peaks and overshoot -> fits across L -> cost."""
+"""The analysis chain on one CampaignData: points -> per-L peaks and overshoot -> fits across L -> cost."""
 
 from __future__ import annotations
 
@@ -22,9 +22,9 @@ from .overshoot import (
     unavailable_overshoot,
 )
 from .peaks import PeakStats, peak_with_errors
-from .reader import Campaign
+from .reader import CampaignData
 from .scaling import Collapse, Curve, Fit, collapse, collapse_free, powerlaw_fit, rc_fit
-from .stats import OBSERVABLES, RESIDUAL_TOLERANCE, Point, bootstrap_rng, control_name, point_table
+from .stats import OBSERVABLES, RESIDUAL_TOLERANCE, PointStats, bootstrap_rng, control_name, point_table
 
 COLLAPSE_BOOT_MAX = 50  # bootstrap replicates re-optimized for the collapse errors (cost ~ 20 ms each)
 COST_BOOT_MAX = 200  # bootstrap replicates per subsample of the error-vs-time curves
@@ -64,7 +64,7 @@ class LResult:
     dim: int
     L: int
     N: int
-    points: list[Point] = field(repr=False)
+    points: list[PointStats] = field(repr=False)
     peaks: dict[str, PeakStats] = field(repr=False)
     overshoots: list[Overshoot] = field(repr=False)
     onset: OvershootOnset = field(repr=False)  # the significance bracket
@@ -89,17 +89,17 @@ class DimResult:
 
 @dataclass
 class Analysis:
-    campaign: Campaign = field(repr=False)
+    campaign: CampaignData = field(repr=False)
     options: Options
     control: str
-    points: list[Point] = field(repr=False)
+    points: list[PointStats] = field(repr=False)
     dims: list[DimResult] = field(repr=False)
     costs: list[PointCost] = field(repr=False)
     L_costs: list[LCost] = field(repr=False)
     notes: list[str] = field(default_factory=list)
 
 
-def _per_L(c: Campaign, points: list[Point], opt: Options) -> LResult:
+def _per_L(c: CampaignData, points: list[PointStats], opt: Options) -> LResult:
     p0 = points[0]
     with_data = [p for p in points if p.n_done >= 2]
     x = np.array([p.x for p in with_data])
@@ -184,7 +184,7 @@ def _per_dim(Ls: list[LResult], opt: Options) -> DimResult:
     return DimResult(Ls[0].dim, Ls, peak_fit, fwhm_fit, rcf, col, colf, fwhm_r_fit)
 
 
-def analyze(c: Campaign, opt: Options | None = None) -> Analysis:
+def analyze(c: CampaignData, opt: Options | None = None) -> Analysis:
     """Run every step; steps that cannot be done carry a reason instead of raising."""
     opt = opt or Options()
     points = point_table(c, opt.bootstrap, opt.seed)

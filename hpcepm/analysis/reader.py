@@ -1,11 +1,11 @@
 """Read hpcepm result files (docs/FORMAT.md; the format is hpcepm/results/schema.py's) in serial mode.
 
-Several files of one job (same root attribute `job_hash`) combine into one `Campaign`: rows are keyed by
+Several files of one job (same root attribute `job_hash`) combine into one `CampaignData`: rows are keyed by
 task key string (schema.key_str: exact, and M = NaN, "no M", never breaks the match); a key done in any
 file counts once (the first file that has it done), and a key in several files keeps its most advanced
 status (schema.PROGRESS). Only rows with status done carry data; every other row is kept for the counts
 of incomplete points. Every declared output column (hpcepm/model/outputs.py: obs/, and the per-task values
-of tasks/ such as the counters and residuals) is read, as its `read_as` dtype, into `Campaign.columns`; a
+of tasks/ such as the counters and residuals) is read, as its `read_as` dtype, into `CampaignData.columns`; a
 column declared after a file was written reads as its fill.
 """
 
@@ -33,12 +33,12 @@ class Snapshot:
     dim: int
     L: int
     gamma: np.ndarray
-    rows: np.ndarray  # indices into the Campaign's task arrays
+    rows: np.ndarray  # indices into the CampaignData's task arrays
     counts: np.ndarray  # (len(rows), S) + (L,)*dim
 
 
 @dataclass
-class Campaign:
+class CampaignData:
     """All tasks of one job, combined over files. Arrays have one entry per distinct task key."""
 
     paths: list[str]
@@ -70,10 +70,10 @@ class Campaign:
         return self.status == DONE
 
 
-# tasks/* read for the analysis (name, dtype given); Campaign.columns has every declared output column.
+# tasks/* read for the analysis (name, dtype given); CampaignData.columns has every declared output column.
 _TASK_FIELDS = {**{c.name: ("f8" if c.dtype.startswith("f") else "i8") for c in schema.KEY_COLUMNS},
                 schema.STATUS.name: "i8", "cpu_s": "f8", "wall_s": "f8"}
-_CAMPAIGN_FIELDS = {f.name for f in fields(Campaign)}
+_DATA_FIELDS = {f.name for f in fields(CampaignData)}
 
 
 def _output_columns() -> list[schema.Column]:
@@ -168,7 +168,7 @@ def _read_snapshots(g: h5py.Group, path: str, out: dict) -> None:
         out["snapshots"].append((d, L, sg, rows[ok], counts))
 
 
-def read_results(paths: Sequence[str | Path]) -> Campaign:
+def read_results(paths: Sequence[str | Path]) -> CampaignData:
     """Read and combine result files of one job. Raises ResultFileError with a message naming the file."""
     if not paths:
         raise ResultFileError("no result file given")
@@ -211,10 +211,10 @@ def read_results(paths: Sequence[str | Path]) -> Campaign:
         return out
 
     columns = {c.name: gather(c.name, c.output.read_as) for c in _output_columns()}
-    c = Campaign(
+    c = CampaignData(
         paths=[p for p, _ in files], job_hash=f0["job_hash"], job_name=f0["job_name"], variant=f0["variant"],
         gamma=f0["gamma"], **{name: gather(name, dt) for name, dt in _TASK_FIELDS.items()},
-        **{name: v for name, v in columns.items() if name in _CAMPAIGN_FIELDS and name not in _TASK_FIELDS},
+        **{name: v for name, v in columns.items() if name in _DATA_FIELDS and name not in _TASK_FIELDS},
         columns=columns,
         duplicates=duplicates,
     )

@@ -28,7 +28,7 @@ from ..results.schema import CHECKPOINTED as STATUS_CHECKPOINTED
 from ..results.schema import DONE as STATUS_DONE
 from ..results.schema import FAILED as STATUS_FAILED
 from ..results.schema import PENDING as STATUS_PENDING
-from .reader import Campaign
+from .reader import CampaignData
 
 OBSERVABLES = ("dn_max", "dsig_max")
 _CHUNK = 256  # bootstrap replicates per block: bounds memory at _CHUNK * n floats
@@ -88,7 +88,7 @@ def obs_stats(x: np.ndarray, N: int, var_boot: np.ndarray) -> ObsStats:
 
 
 @dataclass
-class Point:
+class PointStats:
     dim: int
     L: int
     R: float
@@ -138,7 +138,7 @@ class Point:
 RESIDUAL_TOLERANCE = 1e-4
 
 
-def _max_done(c: Campaign, name: str, done: np.ndarray) -> float:
+def _max_done(c: CampaignData, name: str, done: np.ndarray) -> float:
     col = c.columns.get(name)
     if col is None or done.size == 0:
         return float("nan")
@@ -163,15 +163,15 @@ def mean_curve(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return m, s
 
 
-def stopped_rows(c: Campaign) -> np.ndarray:
+def stopped_rows(c: CampaignData) -> np.ndarray:
     """Per task: whether it ran with a stop rule without full curves (obs/stop; a file without the column
     ran every sample to gamma_max)."""
     codes = c.columns.get("stop")
     return np.zeros(c.dim.shape, dtype=bool) if codes is None else stops.ended_early(codes)
 
 
-def point_table(c: Campaign, bootstrap: int = 1000, seed: int = 0) -> list[Point]:
-    """One Point per distinct (dim, L, R, M), sorted by (dim, L, x). Points with no done sample are kept
+def point_table(c: CampaignData, bootstrap: int = 1000, seed: int = 0) -> list[PointStats]:
+    """One PointStats per distinct (dim, L, R, M), sorted by (dim, L, x). Points with no done sample are kept
     (n_done = 0, NaN statistics) so the report can list them as incomplete."""
     if bootstrap < 2:
         raise ValueError(f"bootstrap must be >= 2, got {bootstrap}")
@@ -195,7 +195,7 @@ def point_table(c: Campaign, bootstrap: int = 1000, seed: int = 0) -> list[Point
         n_stopped = int(np.sum(stopped[done]))
         mn, sn = mean_curve(c.n[done])
         out.append(
-            Point(
+            PointStats(
                 dim=d, L=L, R=R, M=M, x=control_value(c.variant, R, M), N=N, n_done=done.size,
                 n_pending=int(np.sum(st == STATUS_PENDING)), n_failed=int(np.sum(st == STATUS_FAILED)),
                 n_checkpointed=int(np.sum(st == STATUS_CHECKPOINTED)), n_total=sel.size,

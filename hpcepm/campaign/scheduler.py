@@ -33,7 +33,7 @@ from ..tools.parallel import POLL_MAX_S, POLL_MIN_S, poll_recv, rank_size
 from ..tools.storage import StorageFault
 from .progress import Progress, dl_of
 from .runner import Report, apply_report, run_task, warm_up
-from .setup import Plan, check_affinity, done_at_open
+from .setup import RunSetup, check_affinity, done_at_open
 from .signals import StopFlag
 
 TAG_REPORT, TAG_CTRL = 11, 12
@@ -101,7 +101,7 @@ def window(prog: Progress, task) -> int:
     return int(min(MAX_WINDOW, max(WINDOW, math.ceil(QUEUE_S / max(t, 1e-6)))))
 
 
-def master(comm, plan: Plan, store: st.ResultStore, flag: StopFlag, every_s: float) -> tuple[Tally, bool]:
+def master(comm, plan: RunSetup, store: st.ResultStore, flag: StopFlag, every_s: float) -> tuple[Tally, bool]:
     """Rank 0 with workers: hand out tasks, collect reports (and write their rows when the workers
     cannot); returns (tally, whether a stop was requested)."""
     from mpi4py import MPI
@@ -172,7 +172,7 @@ def master(comm, plan: Plan, store: st.ResultStore, flag: StopFlag, every_s: flo
     return tally, bool(flag)
 
 
-def worker(comm, plan: Plan, store: st.ResultStore | None, flag: StopFlag, host: str) -> None:
+def worker(comm, plan: RunSetup, store: st.ResultStore | None, flag: StopFlag, host: str) -> None:
     """A rank > 0: receive tasks, run them in the order received, report each, until told to stop."""
     rank = comm.Get_rank()
     check_affinity(plan.tasks, rank)
@@ -213,7 +213,8 @@ def worker(comm, plan: Plan, store: st.ResultStore | None, flag: StopFlag, host:
         comm.send(rep, dest=0, tag=TAG_REPORT)
 
 
-def solo(plan: Plan, store: st.ResultStore, flag: StopFlag, every_s: float, host: str) -> tuple[Tally, bool]:
+def solo(plan: RunSetup, store: st.ResultStore, flag: StopFlag, every_s: float,
+         host: str) -> tuple[Tally, bool]:
     """One process: run every task here, largest first; returns (tally, whether a stop was requested)."""
     tasks = plan.tasks
     check_affinity(tasks, 0)
@@ -245,7 +246,7 @@ def _count(tally: Tally, prog: Progress, rep: Report, task) -> None:
     prog.maybe_show()
 
 
-def run_role(comm, plan: Plan, store: st.ResultStore | None, flag: StopFlag, every_s: float,
+def run_role(comm, plan: RunSetup, store: st.ResultStore | None, flag: StopFlag, every_s: float,
              host: str) -> tuple[Tally, bool]:
     """This rank's part of the run: solo, master or worker (a worker returns an empty tally)."""
     rank, size = rank_size(comm)

@@ -1,4 +1,4 @@
-"""What a campaign decides before its first task, on rank 0 (then broadcast as a Plan): the job and its
+"""What a campaign decides before its first task, on rank 0 (then broadcast as a RunSetup): the job and its
 tasks (one shard of them with --shard), the output file and whether it can take this job, the writing
 mode; the checks and clean-ups of the file before the first task, and what it still lacks after the
 last one."""
@@ -21,7 +21,7 @@ log = logging.getLogger("hpcepm.campaign")
 
 
 @dataclass
-class Plan:
+class RunSetup:
     """Everything every rank needs, decided and validated on rank 0, then broadcast."""
 
     info: st.JobInfo
@@ -32,7 +32,7 @@ class Plan:
 
 
 def prepare(job_path: str, shard: str | None, checkpoint_every_s: float, size: int, *,
-            check_space: bool = True) -> Plan:
+            check_space: bool = True) -> RunSetup:
     """Load and validate the job for `size` ranks; raises JobError/StoreError/ValueError/OSError (all
     ValueError but OSError). Reads the output if it exists, never writes anything.
 
@@ -72,7 +72,7 @@ def prepare(job_path: str, shard: str | None, checkpoint_every_s: float, size: i
             preflight.check_space(output, preflight.need_existing(job, output, tasks, new, workers))
     else:
         st.grid_of(tasks)  # validates the strain grid before anything is created
-    return Plan(info=info, tasks=tasks, output=output, parallel=size > 1 and want_parallel_h5(),
+    return RunSetup(info=info, tasks=tasks, output=output, parallel=size > 1 and want_parallel_h5(),
                 checkpoint_every_s=float(checkpoint_every_s))
 
 

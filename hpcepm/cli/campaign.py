@@ -239,7 +239,7 @@ def exit_code(left: int, interrupted: bool) -> int:
     return EXIT_INTERRUPTED if interrupted else EXIT_FAILED
 
 
-def _left(plan: setup.Plan, store: st.ResultStore) -> tuple[int, int, int] | None:
+def _left(plan: setup.RunSetup, store: st.ResultStore) -> tuple[int, int, int] | None:
     """(tasks of the job not done, rows of the file not done, checkpoint files), read back from the file
     after it is closed; None if it cannot be read (the file system failed)."""
     try:
@@ -251,8 +251,8 @@ def _left(plan: setup.Plan, store: st.ResultStore) -> tuple[int, int, int] | Non
         return None
 
 
-def _outcome(plan: setup.Plan, store: st.ResultStore, tally: Tally, stopped_by: StopFlag | None, size: int,
-             wall: float, cpu: float) -> int:
+def _outcome(plan: setup.RunSetup, store: st.ResultStore, tally: Tally, stopped_by: StopFlag | None,
+             size: int, wall: float, cpu: float) -> int:
     """Rank 0 after the file is closed: log what this run did and what the file still lacks; the code."""
     counts = _left(plan, store)
     left, pending, with_ckpt = counts if counts is not None else (len(plan.tasks), -1, -1)

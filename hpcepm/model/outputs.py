@@ -2,7 +2,7 @@
 
 Plain data, no HDF5 (the physics core owns what it computes). The result file's columns
 (hpcepm/results/schema.py builds them from `declared()`), the store's row writer, hpcepm-merge, the
-analysis reader (`Campaign.columns`) and the hpcepm-run files all follow these declarations.
+analysis reader (`CampaignData.columns`) and the hpcepm-run files all follow these declarations.
 
 An `Output`:
 
@@ -23,7 +23,7 @@ An `Output`:
     required   True: a result file without it is broken. False (the default for extras): files written
                before it was declared lack it; readers then see `fill`, and reopening such a file for a
                campaign adds the column (rows done before have `fill` there)
-    read_as    dtype the analysis reader gives it (Campaign.columns[name])
+    read_as    dtype the analysis reader gives it (CampaignData.columns[name])
 
 Adding an observable: append an Output with source "extra" and its `compute` to EXTRAS below (every
 process of a campaign, merge and analysis then sees it). `register()` does the same at run time, for one

@@ -31,7 +31,7 @@ checkpoints of unfinished tasks (sidecar.py's files next to a shard) are copied 
 an output declared after a shard was written (not `required`) keeps its fill value in that shard's rows.
 
 Size: ~455 lines, over the ~400 of a module, for one job (reading, checking, planning and writing share
-the Shard and Plan records); this docstring is the specification of the checks.
+the Shard and MergePlan records); this docstring is the specification of the checks.
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ class Shard:
 
 
 @dataclass
-class Plan:
+class MergePlan:
     """What goes where: for each task row of OUT, the (shard index, shard row) it is copied from."""
 
     tasks: list
@@ -195,7 +195,7 @@ def _check_overlap(key: str, copies: list[tuple[int, int]], shards: Sequence[Sha
                                  "of one run (same n)")
 
 
-def plan_merge(shards: Sequence[Shard], out: Path) -> Plan:
+def plan_merge(shards: Sequence[Shard], out: Path) -> MergePlan:
     """Map every task of the job to its source row; raise MergeError on a foreign row or a conflict."""
     job = _job_of(shards, out)
     tasks = job.tasks()
@@ -234,10 +234,10 @@ def plan_merge(shards: Sequence[Shard], out: Path) -> Plan:
             partial[j] = max(here, key=lambda ir: sc.PROGRESS.get(int(shards[ir[0]].status[ir[1]]), -1))
         else:
             missing.append(j)
-    return Plan(tasks=tasks, info=info, source=source, partial=partial, missing=missing, duplicates=dups)
+    return MergePlan(tasks=tasks, info=info, source=source, partial=partial, missing=missing, duplicates=dups)
 
 
-def gap_report(plan: Plan, shards: Sequence[Shard]) -> str:
+def gap_report(plan: MergePlan, shards: Sequence[Shard]) -> str:
     """Text naming every task no shard has done: by file and status, and those in no file at all."""
     T = len(plan.tasks)
     ngap = len(plan.partial) + len(plan.missing)
@@ -263,7 +263,7 @@ def _listing(keys: Sequence[str]) -> str:
     return ", ".join(keys[:MAX_LISTED]) + more
 
 
-def _missing_shards(plan: Plan, shards: Sequence[Shard]) -> str:
+def _missing_shards(plan: MergePlan, shards: Sequence[Shard]) -> str:
     """Which shard files (by the i-of-n naming) would hold the tasks in no file."""
     from ..job.tasks import shard, shard_output
 
@@ -297,7 +297,7 @@ def _provenance(shards: Sequence[Shard]) -> str:
     return json.dumps(out, sort_keys=True)
 
 
-def _copy_columns(f, plan: Plan, shards: Sequence[Shard], rows_of: dict[int, tuple[int, int]]) -> None:
+def _copy_columns(f, plan: MergePlan, shards: Sequence[Shard], rows_of: dict[int, tuple[int, int]]) -> None:
     """Every tasks/* and obs/* column but the status and the key columns, assembled from the sources."""
     by_shard: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for i in sorted({i for i, _ in rows_of.values()}):
@@ -333,7 +333,7 @@ def _copy_columns(f, plan: Plan, shards: Sequence[Shard], rows_of: dict[int, tup
             g.close()
 
 
-def _copy_snapshots(f, g, plan: Plan, out_rows: np.ndarray, src_rows: np.ndarray) -> None:
+def _copy_snapshots(f, g, plan: MergePlan, out_rows: np.ndarray, src_rows: np.ndarray) -> None:
     """Snapshot counts: /snapshots/counts_D{d}_L{L} entries, located through each file's rows_D{d}_L{L}."""
     sg_out, sg_in = f["snapshots"], g["snapshots"]
     index: dict[str, tuple[dict[int, int], dict[int, int]]] = {}
@@ -352,7 +352,7 @@ def _copy_snapshots(f, g, plan: Plan, out_rows: np.ndarray, src_rows: np.ndarray
             sg_out[f"counts_{name}"][pos_out[j]] = sg_in[f"counts_{name}"][pos_in[r]]
 
 
-def _copy_side_files(plan: Plan, shards: Sequence[Shard], out: Path) -> None:
+def _copy_side_files(plan: MergePlan, shards: Sequence[Shard], out: Path) -> None:
     """Avalanche lists of done tasks; checkpoints of checkpointed tasks (sidecar.py's directories), each
     copied through a temporary (StorageFault if the file system refuses)."""
     copies = [(avalanche_path(shards[i].path, plan.tasks[j].key_str), avalanche_dir(out))
@@ -380,7 +380,7 @@ def remove_stale_temporaries(out: Path) -> None:
             p.unlink(missing_ok=True)
 
 
-def write_merged(plan: Plan, shards: Sequence[Shard], out: Path) -> None:
+def write_merged(plan: MergePlan, shards: Sequence[Shard], out: Path) -> None:
     """Build OUT whole in memory (layout.new_image, then the rows copied from the shards), copy the side
     files, then write OUT through a temporary (hpcepm.tools.files.write_whole: space reserved first,
     renamed onto OUT when complete). StorageFault if a write fails; OUT is then untouched."""
@@ -438,7 +438,7 @@ def _check_paths(out: Path, shard_paths: Sequence[Path], force: bool) -> None:
 
 
 def merge(out: str | Path, shard_paths: Sequence[str | Path], *, force: bool = False,
-          allow_incomplete: bool = False) -> Plan:
+          allow_incomplete: bool = False) -> MergePlan:
     """Library entry: merge `shard_paths` into `out`; MergeError (a ValueError) on any refusal."""
     out = Path(out)
     paths = [Path(p) for p in shard_paths]
