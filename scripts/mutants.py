@@ -97,9 +97,9 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
     ),
     (
         "refine drops the rule",
-        "hpcepm/plan/jobwrite.py",
-        "        if stop != job.stop:\n",
-        "        if False:\n",
+        "hpcepm/job/writer.py",
+        "        stop = e.stop if e is not None else job.stop\n",
+        "        stop = job.stop\n",
         [f"{T}::test_refine_writes_each_points_rule"],
     ),
     (
@@ -140,9 +140,9 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
     ),
     (
         "refine gives every member the first ensemble's R",
-        "hpcepm/plan/jobwrite.py",
-        '            lines.append(f"    R: {R!r}")',
-        '            lines.append(f"    R: {job.ensembles[0].R[0]!r}")',
+        "hpcepm/job/writer.py",
+        "        R = float((e if e is not None else job.ensembles[0]).R[0]) if uses_M else 0.0\n",
+        "        R = float(job.ensembles[0].R[0]) if uses_M else 0.0\n",
         ["tests/test_refine.py::test_refine_keeps_precision_and_each_ensembles_fixed_R"],
     ),
     (

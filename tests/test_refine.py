@@ -90,14 +90,8 @@ def test_refine_brackets_a_planted_peak(tmp_path):
         assert all(p.n_new >= math.ceil(WING_FRACTION * top) for p in pp)
         assert math.sqrt(rel_var(pp)) <= 0.1 + 1e-9  # the target is reached (no budget)
     # the job keeps every old task and adds only
-    for k, n in job_members_of(job).items():
+    for k, n in job.members().items():
         assert r.members[k] >= n
-
-
-def job_members_of(job):
-    from hpcepm.plan.jobwrite import job_members
-
-    return job_members(job)
 
 
 def test_refine_samples_follow_the_neyman_rule(tmp_path):

@@ -461,15 +461,14 @@ def test_calibrate_from_a_pilot_keeps_the_rule(tmp_path):
 
 def test_refine_writes_each_points_rule(tmp_path):
     """The job --refine writes keeps every member's rule; a new R takes its nearest neighbour's."""
-    from hpcepm.job.jobfile import load_job, parse_job
-    from hpcepm.plan.jobwrite import job_members, job_yaml
+    from hpcepm.job.jobfile import load_job
 
     job = load_job(_job(tmp_path))
-    members = job_members(job)
+    members = job.members()
     members[(2, 16, 0.25)] = 3  # a value refine added, between two dn_final ones
     members[(2, 16, 0.55)] = 3  # next to the full-curve 0.6
-    text = job_yaml(job, members, "test", tmp_path / "new.yaml")
-    new = parse_job(text, tmp_path)
+    (tmp_path / "new.yaml").write_text(job.with_members(members, tmp_path / "new.yaml", "test").text)
+    new = load_job(tmp_path / "new.yaml")
     rules = {(t.key[1], t.key[2]): t.params.stop for t in new.tasks()}
     assert rules[(16, 0.2)] == rules[(16, 0.3)] == rules[(24, 0.3)] == rules[(16, 0.25)] == "dn_final"
     assert rules[(16, 0.6)] == rules[(16, 0.55)] == "gamma_max"

@@ -6,7 +6,10 @@ file counts once (the first file that has it done), and a key in several files k
 status (schema.PROGRESS). Only rows with status done carry data; every other row is kept for the counts
 of incomplete points. Every declared output column (hpcepm/model/outputs.py: obs/, and the per-task values
 of tasks/ such as the counters and residuals) is read, as its `read_as` dtype, into `CampaignData.columns`; a
-column declared after a file was written reads as its fill.
+column declared after a file was written reads as its fill. How each row ran is kept too (the planner
+calibrates with it): `rank` and `host` (the run columns schema.RANK, schema.HOST; their fills where a file
+lacks them) and `threads` (FFTW threads: the root attribute since 0.2, the 0.1 column tasks/threads
+before, else 1).
 """
 
 from __future__ import annotations
@@ -60,6 +63,10 @@ class CampaignData:
     gamma_at_dsig_max: np.ndarray
     sigma: np.ndarray
     n: np.ndarray
+    # how each row ran (module docstring); empty in a CampaignData built by hand
+    rank: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    host: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=schema.HOST.dtype))
+    threads: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     columns: dict[str, np.ndarray] = field(default_factory=dict)  # every declared output column, by name
     snapshots: list[Snapshot] = field(default_factory=list)
     duplicates: int = 0
@@ -74,6 +81,8 @@ class CampaignData:
 _TASK_FIELDS = {**{c.name: ("f8" if c.dtype.startswith("f") else "i8") for c in schema.KEY_COLUMNS},
                 schema.STATUS.name: "i8", "cpu_s": "f8", "wall_s": "f8"}
 _DATA_FIELDS = {f.name for f in fields(CampaignData)}
+# How a row ran (run columns: a file may lack them, then they read as their fill); dtype as read.
+_RUN_FIELDS = {c.name: (c, "i8" if c.dtype.startswith("i") else c.dtype) for c in (schema.RANK, schema.HOST)}
 
 
 def _output_columns() -> list[schema.Column]:
@@ -113,6 +122,12 @@ def _read_one(path: str) -> dict:
                 if name != schema.STATUS.name:
                     out[name] = np.asarray(f["tasks/" + name][...])
             T, K1 = out["status"].shape[0], out["gamma"].size
+            for name, (c, dt) in _RUN_FIELDS.items():
+                out[name] = (np.asarray(f[c.path][...], dtype=dt) if c.path in f
+                             else np.full(T, c.fill, dtype=dt))
+            out["threads"] = (np.asarray(f[schema.THREADS_V0_1.path][...], dtype=np.int64)
+                              if schema.THREADS_V0_1.path in f
+                              else np.full(T, int(f.attrs.get("threads", 1)), dtype=np.int64))
             for c in _output_columns():
                 shape = (T,) if c.kind == "scalar" else (T, K1)
                 if c.path in f or c.required:
@@ -124,7 +139,7 @@ def _read_one(path: str) -> dict:
                     raise ResultFileError(msg)
         except KeyError as e:
             raise ResultFileError(f"{path}: broken result file, dataset missing ({e})") from None
-        for name in _TASK_FIELDS:
+        for name in (*_TASK_FIELDS, *_RUN_FIELDS):
             if out[name].shape[:1] != (T,):
                 msg = f"{path}: dataset {name} has {out[name].shape[:1]} rows, tasks/status has {T}"
                 raise ResultFileError(msg)
@@ -214,6 +229,7 @@ def read_results(paths: Sequence[str | Path]) -> CampaignData:
     c = CampaignData(
         paths=[p for p, _ in files], job_hash=f0["job_hash"], job_name=f0["job_name"], variant=f0["variant"],
         gamma=f0["gamma"], **{name: gather(name, dt) for name, dt in _TASK_FIELDS.items()},
+        **{name: gather(name, dt) for name, (_, dt) in _RUN_FIELDS.items()}, threads=gather("threads", "i8"),
         **{name: v for name, v in columns.items() if name in _DATA_FIELDS and name not in _TASK_FIELDS},
         columns=columns,
         duplicates=duplicates,

@@ -88,7 +88,7 @@ def build_parser() -> Parser:
                    help="start even if the output's file system seems short of space or inodes (for file "
                         "systems whose free-space figures are wrong); a full disk then stops the run, exit 4")
     p.add_argument("--debug", action="store_true", help="log debug details (tracebacks of storage faults)")
-    from ..plan.cli import add_arguments as add_plan_arguments  # --plan, --refine, ... (hpcepm/plan/cli.py)
+    from .plan import add_arguments as add_plan_arguments  # --plan, --refine, ... (hpcepm/cli/plan.py)
 
     add_plan_arguments(p)
     return p
@@ -121,8 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         args = parse_args(parser, sys.argv[1:] if argv is None else list(argv))
     except UsageError as exc:
         return _usage(parser, exc)
-    from ..plan.cli import dispatch as plan_dispatch
-    from ..plan.cli import wants_dispatch
+    from .plan import dispatch as plan_dispatch
+    from .plan import wants_dispatch
 
     if wants_dispatch(args):  # --plan / --refine / --calibrate-here: no MPI, no signal handlers, no output
         return plan_dispatch(args)

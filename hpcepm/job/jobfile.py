@@ -67,6 +67,7 @@ from typing import Any
 
 from ..model import stops, variants
 from ..model.sample import DEFAULT_GAMMA_MAX, PRECISIONS, SampleParams, precision_refusal
+from . import writer
 from .ensemble import ENSEMBLE_KEYS, Ensemble, parse_ensemble, parse_stop, sample_params
 from .errors import JobError, JobWarning
 from .hashes import LEGACY_MAX_THREADS, legacy_hashes, model_sha
@@ -182,6 +183,33 @@ class Job:
             self._tasks.extend(_build_tasks(self))
         return list(self._tasks)
 
+    def members(self) -> dict[tuple[int, int, float], int]:
+        """(dim, L, value) -> samples of every ensemble member (hpcepm.job.writer, "members")."""
+        return writer.members(self)
+
+    def member_ensemble(self, dim: int, L: int, value: float) -> Ensemble | None:
+        """The ensemble member (dim, L, value) belongs to, or would belong to if added (writer)."""
+        return writer.member_ensemble(self, dim, L, value)
+
+    def member_stop(self, dim: int, L: int, value: float) -> str:
+        """The stop rule of member (dim, L, value): its member ensemble's, else the job's default."""
+        return writer.member_stop(self, dim, L, value)
+
+    def to_yaml(self, path: str | os.PathLike, header: str = "") -> str:
+        """This job's YAML text as a file at `path`, which load_job(path) reads back to an equal Job
+        (hpcepm.job.writer, "to_yaml round trip"); `header` becomes leading comments."""
+        return writer.to_yaml(self, path, header)
+
+    def with_members(self, members: dict[tuple[int, int, float], int], path: str | os.PathLike,
+                     header: str = "") -> Job:
+        """This job's model part with exactly these members ((dim, L, value) -> samples; each keeping its
+        member ensemble's stop rule and fixed R), built and validated in memory as the job file at `path`:
+        its `text` is to_yaml(path, header), its source `path`, and load_job(path) of that text gives an
+        equal Job. JobError as load_job would raise it."""
+        job = replace(self, ensembles=writer.ensembles_of(self, members), source=str(path), text="")
+        job = replace(job, text=writer.to_yaml(job, path, header))
+        return _finish(job)
+
     @property
     def n_tasks(self) -> int:
         """len(tasks()), without building them."""
@@ -287,26 +315,31 @@ def _parse(text: str, base_dir: Path, source: str | None, default_name: str | No
     if not isinstance(ens_raw, list) or not ens_raw:
         raise JobError("ensembles", f"expected a non-empty list of ensembles, got {describe(ens_raw)}")
     ensembles = tuple(parse_ensemble(f"ensembles[{i}]", e, variant, stop) for i, e in enumerate(ens_raw))
-    for i, e in enumerate(ensembles):
-        for L in e.L:
-            why = precision_refusal(e.dim, L, precision)
-            if why:
-                raise JobError(f"ensembles[{i}].L", f"{why} (job key precision: {precision})")
-
     job = Job(
         name=name, variant=variant, seed=seed, gamma_max=gamma_max, dgamma=dgamma, threads=threads,
         output=out, text=text, snapshots=snapshots, avalanches=avalanches,
         max_avalanche_steps=max_avalanche_steps, ensembles=ensembles, source=source, precision=precision,
         stop=stop,
     )  # fmt: skip
+    return _finish(job)
+
+
+def _finish(job: Job) -> Job:
+    """The checks across ensembles (precision limits, members, memory) and the yield warnings, for a job
+    parsed from a file and for one built in memory (Job.with_members) alike."""
+    for i, e in enumerate(job.ensembles):
+        for L in e.L:
+            why = precision_refusal(e.dim, L, job.precision)
+            if why:
+                raise JobError(f"ensembles[{i}].L", f"{why} (job key precision: {job.precision})")
     _check_members(job)
     check_memory(job)
     found = yield_warnings(job)
     if found:
         object.__setattr__(job, "warnings", tuple(found))
-        where = f"{source}: " if source else ""
+        where = f"{job.source}: " if job.source else ""
         for w in found:
-            warnings.warn(f"{where}{w}", JobWarning, stacklevel=3)
+            warnings.warn(f"{where}{w}", JobWarning, stacklevel=4)
     return job
 
 

@@ -81,6 +81,18 @@ class Variant:
         """The value a task's seed (and an analysis point's bootstrap stream) is keyed by: R or M."""
         return float(M) if self.uses_M else float(R)
 
+    def control_value(self, R: float, M: float | None) -> float:
+        """The value of the scanned control parameter of a row (R, M): R, or M when control is 'M'."""
+        return float(M) if self.uses_M else float(R)
+
+    def axis_of(self, value: float) -> float:
+        """The axis x of a control value: x = value, or x = 1/value when control is 'M' (axis_value)."""
+        return 1.0 / float(value) if self.uses_M else float(value)
+
+    def value_of(self, x: float) -> float:
+        """The control value at axis x, the inverse of axis_of: x, or 1/x when control is 'M'."""
+        return 1.0 / float(x) if self.uses_M else float(x)
+
 
 # Yield strains: mean gamma at Delta n_max over 8 (2D L = 64) and 6 (3D L = 16) samples per value, run to
 # gamma_max = 3 by scripts/yield_strains.py (docs/MODEL.md, "Strain range"); x = 0 is the R -> 0 limit
@@ -209,5 +221,13 @@ def seed_value(name: str, R: float, M: float) -> float:
     return v.seed_value(R, M) if v is not None else float(R)
 
 
+def control_value(name: str, R: float, M: float) -> float:
+    """The control value of a row (R, M) of variant `name`: R, or M for control 'M' (R for an undeclared
+    name, as axis_name)."""
+    v = find(name)
+    return v.control_value(R, M) if v is not None else float(R)
+
+
 __all__ = ["DECLARED", "DEFAULT_R_RANDOM_THRESHOLDS", "NAMES", "Variant", "axis_name", "axis_value",
-           "by_code", "check_declarations", "codes", "find", "get", "m_variants", "names", "seed_value"]
+           "by_code", "check_declarations", "codes", "control_value", "find", "get", "m_variants", "names",
+           "seed_value"]

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from ..model import stops
+from ..model import stops, variants
 from .costmodel import CalibrationError, CostModel, build
 from .counts import COUNTS, FILE_COUNTS, Point
 
@@ -84,6 +84,19 @@ def load_model(result_files: Sequence[str] = ()) -> tuple[CostModel, str]:
     return model, f"{where} + {n} task time(s) from {', '.join(result_files)}"
 
 
+def model_for(result_files: Sequence[str] = (), measure_here: bool = False,
+              log: Callable[[str], None] | None = None) -> tuple[CostModel, str]:
+    """(model, where it comes from) for --plan: calibrate_here first when `measure_here` (then extended by
+    the result files' points), else load_model(result_files)."""
+    if not measure_here:
+        return load_model(result_files)
+    model, path = calibrate_here(log=log)
+    if not result_files:
+        return model, f"{path} (just measured)"
+    pts = [p for f in result_files for p in points_from_results(f)]
+    return extend(model, pts), f"{path} (just measured) + {', '.join(result_files)}"
+
+
 def extend(base: CostModel, pts: list[Point]) -> CostModel:
     """Refit with result-file points added (their counts pool with the saved ones; their times scale
     the machine terms)."""
@@ -99,66 +112,50 @@ def extend(base: CostModel, pts: list[Point]) -> CostModel:
 
 def points_from_results(path: str) -> list[Point]:
     """One Point per (dim, L, R/M, threads, stop rule) of the done rows of a result file (module docstring;
-    a file written before obs/stop ran every sample to gamma_max)."""
-    from ..results.schema import open_ro, stop_codes
+    a file written before obs/stop ran every sample to gamma_max), read by hpcepm.analysis.reader. Its
+    sparse_events count is the rows' own where the file has the engine counter `sparse_events` (every
+    row of the point >= 0), else NaN (the cost model estimates it from the calibration)."""
+    from ..analysis.reader import ResultFileError, read_results
 
-    if not Path(path).is_file():
-        raise CalibrationError(f"{path}: no such file")
     try:
-        f = open_ro(path)
-    except OSError as e:
-        raise CalibrationError(f"{path}: not an HDF5 file, so not an hpcepm result file ({e})") from None
-    with f:
-        if f.attrs.get("format") not in ("hpcepm-results", b"hpcepm-results"):
-            raise CalibrationError(f"{path}: not an hpcepm result file")
-        try:
-            t = f["tasks"]
-            st = np.asarray(t["status"][...])
-            cols = {
-                k: np.asarray(t[k][...])
-                for k in ("dim", "L", "R", "M", "cpu_s", "wall_s", "rank", "host", *FILE_COUNTS)
-            }
-            # threads: a root attribute since 0.2 (0.1 files have a column)
-            cols["threads"] = (np.asarray(t["threads"][...]) if "threads" in t
-                               else np.full(st.shape, int(f.attrs.get("threads", 1))))
-        except KeyError as e:
-            raise CalibrationError(f"{path}: broken result file, dataset missing ({e})") from None
-        variant = f.attrs.get("variant", "standard")
-        variant = variant.decode() if isinstance(variant, bytes) else str(variant)
-        gamma = float(f.attrs.get("gamma_max", np.asarray(f["grid/gamma"][-1])))
-        codes = stop_codes(f)
-    rule = [stops.by_code(c).name for c in codes]
+        camp = read_results([path])
+    except ResultFileError as e:
+        raise CalibrationError(str(e)) from None
+    cols = camp.columns
+    rule = [stops.by_code(int(c)).name for c in cols["stop"]]
+    x = np.array([variants.control_value(camp.variant, R, M) for R, M in zip(camp.R, camp.M, strict=True)])
+    gamma = float(camp.gamma[-1])
     # done rows with a time and real counters (a row without events cannot be an engine run)
-    done = np.flatnonzero((st == 1) & np.isfinite(cols["cpu_s"]) & (cols["cpu_s"] > 0) & (cols["events"] > 0))
+    done = np.flatnonzero(camp.done & np.isfinite(camp.cpu_s) & (camp.cpu_s > 0) & (cols["events"] > 0))
     if done.size == 0:
         return []
     # Workers per host during the run: distinct ranks that finished tasks there.
     busy_of: dict[bytes, int] = {}
-    for h in np.unique(cols["host"][done]):
-        sel = done[cols["host"][done] == h]
-        busy_of[bytes(h)] = len(set(cols["rank"][sel].tolist()))
-    rt = variant == "random_thresholds"
-    x = cols["M"] if rt else cols["R"]
+    for h in np.unique(camp.host[done]):
+        sel = done[camp.host[done] == h]
+        busy_of[bytes(h)] = len(set(camp.rank[sel].tolist()))
     keys: dict[tuple, list[int]] = {}
     for i in done:
         keys.setdefault(
-            (int(cols["dim"][i]), int(cols["L"][i]), float(x[i]), int(cols["threads"][i]), rule[i]), []
+            (int(camp.dim[i]), int(camp.L[i]), float(x[i]), int(camp.threads[i]), rule[i]), []
         ).append(int(i))
     base, _ = base_model()  # its slow-down factors de-rate the rows' times
     out = []
     for (dim, L, xv, threads, stop), rows in sorted(keys.items()):
         rows_a = np.array(rows)
-        tcol = cols["wall_s"] if threads > 1 else cols["cpu_s"]
+        tcol = camp.wall_s if threads > 1 else camp.cpu_s
         ts = []
         for i in rows_a:
-            busy = busy_of[bytes(cols["host"][i])] * threads
+            busy = busy_of[bytes(camp.host[i])] * threads
             ts.append(float(tcol[i]) / base.slowdown_factor(dim, L, busy))
         ts_a = np.array(ts)
         counts = {c: float(np.mean(cols[c][rows_a])) for c in FILE_COUNTS}
-        counts["sparse_events"] = float("nan")  # not in a result file: estimated from the calibration
+        sparse = cols.get("sparse_events")
+        counts["sparse_events"] = (float(np.mean(sparse[rows_a])) if sparse is not None
+                                   and bool(np.all(sparse[rows_a] >= 0)) else float("nan"))
         out.append(
             Point(
-                variant,
+                camp.variant,
                 dim,
                 L,
                 xv,

@@ -424,13 +424,13 @@ class CostModel:
         )
 
     def save(self, path: str | Path) -> None:
-        import os
+        """Write the calibration JSON to `path` (its folder made if missing) by tools.files.atomic_write."""
+        from ..tools.files import atomic_write
 
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(self.to_json(), indent=1, sort_keys=True) + "\n")
-        tmp.replace(p)
+        text = json.dumps(self.to_json(), indent=1, sort_keys=True) + "\n"
+        atomic_write(p, lambda tmp: tmp.write_text(text))
 
     @classmethod
     def load(cls, path: str | Path) -> CostModel:

@@ -96,28 +96,14 @@ class Plan:
     task_seconds: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
 
-def _points(job) -> dict[tuple[int, int, float], int]:
-    """(dim, L, x) -> number of tasks; x = R, or M for random_thresholds."""
-    rt = job.variant == "random_thresholds"
-    out: dict[tuple[int, int, float], int] = {}
-    for e in job.ensembles:
-        vals = e.M if rt else e.R
-        for L in e.L:
-            for v in vals:
-                out[(e.dim, L, float(v))] = out.get((e.dim, L, float(v)), 0) + e.samples[L]
-    return out
-
-
-
 def plan_job(
     job, model: CostModel, model_source: str, slurm: SlurmShape | None = None, baseline: int | None = None
 ) -> Plan:
     """The plan of the module docstring."""
     from .calibrate import baseline_of
-    from .jobwrite import member_stop
 
     base = baseline if baseline is not None else baseline_of(model)
-    pts = _points(job)
+    pts = job.members()  # (dim, L, control value) -> tasks
     busy = slurm.busy_cores() if slurm else 1
     threads = int(job.threads)
     mem_kw = dict(
@@ -135,7 +121,7 @@ def plan_job(
         n_tot, s_tot, sig_tot, lo_tot, hi_tot, s_max, cvs, rnotes = 0, 0.0, 0.0, 0.0, 0.0, 0.0, [], []
         for x in xs:
             n = pts[(dim, L, x)]
-            rule = member_stop(job, dim, L, x)
+            rule = job.member_stop(dim, L, x)
             pr = model.predict(dim, L, x, job.gamma_max, threads, busy, job.variant, rule, job.precision)
             n_tot += n
             s_tot += n * pr.seconds

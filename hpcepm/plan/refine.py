@@ -32,10 +32,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from .jobwrite import job_members, member_stop
+from ..model import variants
 from .windows import (
     BOOTSTRAP,
     LWindow,
@@ -53,7 +54,8 @@ MIN_SAMPLES = 10
 PEAK_WINDOW = 0.8  # analysis.peaks.PEAK_WINDOW
 
 
-def _fmt(v: float, e: float | None = None) -> str:
+def fmt_value(v: float, e: float | None = None) -> str:
+    """`v` (with its error `e`) in 4 significant digits; '-' when not finite."""
     if not math.isfinite(v):
         return "-"
     return f"{v:.4g}" + (f" +- {e:.2g}" if e is not None and math.isfinite(e) else "")
@@ -184,10 +186,10 @@ def refine(
             f"{result_files[0]}: results of another job (job_hash {camp.job_hash[:12]}... != "
             f"{job.model_hash()[:12]}... of {job.source or job.name}): refine the job that wrote them"
         )
-    rt = job.variant == "random_thresholds"
+    decl = variants.get(job.variant)
     pts = point_table(camp, bootstrap=bootstrap, seed=0)
     peaks = analyze_peaks(pts)
-    members = job_members(job)
+    members = job.members()
     notes: list[str] = []
     job_L = sorted({(d, L) for d, L, _ in members})
     # Every measured L (the job's or not: a pilot may have run smaller ones) informs the fits across L;
@@ -222,7 +224,7 @@ def refine(
     for key, w in sorted(windows.items()):
         dim, L = key
         existing_vals = sorted(v for d, LL, v in members if d == dim and LL == L)
-        existing_x = [1.0 / v if rt else v for v in existing_vals]
+        existing_x = [decl.axis_of(v) for v in existing_vals]
         new_x = grid_values(w.lo, w.hi, w.step, existing_x)
         w.new_x = new_x
         xs_all = sorted(set(existing_x) | set(new_x))
@@ -238,8 +240,8 @@ def refine(
         mchi = np.array([mp[x].obs["dn_max"].chi for x in mx]) if mx.size else np.zeros(0)
         pp = []
         for x in xs_all:
-            v = 1.0 / x if rt else x
-            n_old = members.get((dim, L, v), 0) if not rt else _member_near(members, dim, L, v)
+            v = decl.value_of(x)
+            n_old = _member_near(members, dim, L, v)  # within 1e-9: 1/x of an M value need not be exact
             if x in mp and height:
                 shape = mp[x].obs["dn_max"].chi / height
                 gj = (
@@ -253,8 +255,8 @@ def refine(
                 shape, gj = float(_lorentz(np.array([x]), w.x_c, w.fwhm)[0]), g_med
             else:
                 shape, gj = 0.5, g_med
-            pr = model.predict(dim, L, v if rt else x, job.gamma_max, threads, 1, job.variant,
-                               member_stop(job, dim, L, float(v)), job.precision)
+            pr = model.predict(dim, L, v, job.gamma_max, threads, 1, job.variant,
+                               job.member_stop(dim, L, float(v)), job.precision)
             pp.append(PointPlan(dim, L, x, v, n_old, n_old, shape, gj, pr.seconds * threads / 3600, False))
         if math.isfinite(w.x_c) and w.status in ("bracketed", "predicted"):
             _mark_peak(pp, w.x_c)
@@ -283,7 +285,8 @@ def refine(
         if key not in windows:
             notes.append(
                 f"D={key[0]} L={key[1]} (in the results, not in the job): {w.status}, x_c "
-                f"{_fmt(w.x_c, w.x_c_err)}, FWHM {_fmt(w.fwhm, w.fwhm_err)}: used for the fits across L"
+                f"{fmt_value(w.x_c, w.x_c_err)}, FWHM {fmt_value(w.fwhm, w.fwhm_err)}: used for the fits "
+                "across L"
             )
     return Refinement(list(windows.values()), groups, new_members, added, spent, budget_h, target, notes)
 
@@ -326,4 +329,83 @@ def _mark_peak(pp: list[PointPlan], xc: float) -> None:
         pp[i].weight = float(wi)
 
 
-# ------------------------------------------------------------------------------------------------ cli
+# ------------------------------------------------------------------------------------------ the new jobs
+
+
+def refined_job(job, r: Refinement, path: str | Path, header: str = ""):
+    """The refined job (r.members), built in memory as the job file at `path` (Job.with_members). It must
+    keep the model part (same hash), the output and every task of `job`: RefineError otherwise (a bug
+    here must not write a job that would start another file or drop tasks)."""
+    from ..job import JobError
+
+    try:
+        new = job.with_members(r.members, path, header)
+    except JobError as e:  # pragma: no cover - the members come from the job and the checked grid
+        raise RefineError(f"internal error: the refined job does not validate ({e})") from None
+    if new.model_hash() != job.model_hash() or Path(new.output) != Path(job.output):
+        raise RefineError("internal error: the refined job changed the model part or the output")
+    if not {t.key_str for t in job.tasks()} <= {t.key_str for t in new.tasks()}:
+        raise RefineError("internal error: the refined job lost tasks of the original")
+    return new
+
+
+def added_job(job, r: Refinement):
+    """A job of the added tasks only (for the planner): same model part, samples = the added counts;
+    None when nothing is added. Never written (its path only places the output)."""
+    if not r.added:
+        return None
+    return job.with_members(r.added, Path(job.output).parent / "added-tasks.yaml", "added tasks only")
+
+
+def format_refinement(r: Refinement, job) -> str:
+    """What --refine found and added, per L (printed before the plan of the added tasks)."""
+    xn = variants.get(job.variant).axis_name
+    lines = [
+        f"refinement of job {job.name!r}: target relative error of the chi_dis(dn_max) peak height "
+        f"{r.target:g}" + (f", budget {r.budget_h:g} core-hours" if r.budget_h is not None else "")
+    ]
+    for w in sorted(r.windows, key=lambda w: (w.dim, w.L)):
+        pp = r.points.get((w.dim, w.L), [])
+        err_after = math.sqrt(rel_var(pp)) if any(p.peak for p in pp) else float("nan")
+        added = sum(p.n_new - p.n_old for p in pp)
+        peak_n = sorted({p.n_new for p in pp if p.peak})
+        lines.append(
+            f"D={w.dim} L={w.L}: {w.status}; {xn}_c {fmt_value(w.x_c, w.x_c_err)}, "
+            f"FWHM {fmt_value(w.fwhm, w.fwhm_err)}, height rel. error now {fmt_value(w.height_rel_err)} "
+            f"-> predicted {fmt_value(err_after)}"
+        )
+        nx = w.new_x
+        lines.append(
+            f"  window {w.lo:.4g}..{w.hi:.4g}, step {w.step:g}: {len(nx)} new {xn} value(s)"
+            + (f" ({min(nx):g}..{max(nx):g})" if nx else "")
+            + f"; samples at the peak {peak_n if peak_n else '-'}; {added} task(s) added"
+        )
+        for m in w.messages:
+            lines.append(f"  {m}")
+    for n in r.notes:
+        lines.append(f"note: {n}")
+    lines.append(
+        f"added: {sum(r.added.values())} tasks, predicted {r.added_core_h:.4g} core-hours "
+        "(one worker per node; the plan below)"
+    )
+    return "\n".join(lines)
+
+
+WINDOW_KEYS = ("dim", "L", "status", "x_c", "x_c_err", "fwhm", "fwhm_err", "height", "height_rel_err", "lo",
+               "hi", "step", "new_x", "messages")
+
+
+def refinement_json(r: Refinement) -> dict:
+    """The windows, samples and notes of a refinement as plain JSON values (non-finite floats kept)."""
+    return {
+        "added_tasks": sum(r.added.values()),
+        "added_core_hours": r.added_core_h,
+        "windows": [{k: getattr(w, k) for k in WINDOW_KEYS} for w in r.windows],
+        "samples": [
+            {"dim": p.dim, "L": p.L, "x": p.x, "value": p.value, "n_old": p.n_old, "n_new": p.n_new,
+             "peak": p.peak}
+            for pp in r.points.values()
+            for p in pp
+        ],
+        "notes": r.notes,
+    }
