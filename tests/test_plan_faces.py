@@ -175,9 +175,9 @@ def small_file(tmp_path_factory):
     return d / "s.h5"
 
 
-def test_reader_keeps_how_each_row_ran(small_file):
+def test_reader_keeps_how_each_row_ran(small_file, tmp_path):
     """CampaignData.rank, host, threads: the run columns and the root attribute threads; a 0.1 file's
-    threads column."""
+    threads column (the fixtures' column is all 1, so copies get other values)."""
     from hpcepm.analysis.reader import read_results
     from hpcepm.results import provenance
 
@@ -185,10 +185,17 @@ def test_reader_keeps_how_each_row_ran(small_file):
     assert c.rank.shape == c.host.shape == c.threads.shape == c.status.shape
     assert set(c.rank[c.done].tolist()) == {0} and set(c.threads.tolist()) == {1}
     assert {bytes(h).decode() for h in c.host[c.done]} == {provenance.host()}
-    old = read_results([str(Path(__file__).parent / "data" / "v0_1" / "smoke.h5")])
-    with h5py.File(Path(__file__).parent / "data" / "v0_1" / "smoke.h5", "r") as f:
-        want = np.asarray(f["tasks/threads"][...])
-    assert np.array_equal(old.threads, want) and old.threads.max() >= 1
+    new, old = tmp_path / "new.h5", tmp_path / "old.h5"
+    new.write_bytes(small_file.read_bytes())
+    old.write_bytes((Path(__file__).parent / "data" / "v0_1" / "smoke.h5").read_bytes())
+    with h5py.File(new, "a") as f:
+        f.attrs["threads"] = np.int64(3)
+    with h5py.File(old, "a") as f:
+        t = f["tasks/threads"]
+        t[...] = 2 + np.arange(t.shape[0]) % 2
+        want = np.asarray(t[...])
+    assert set(read_results([str(new)]).threads.tolist()) == {3}
+    assert np.array_equal(read_results([str(old)]).threads, want)
 
 
 def test_points_from_results_use_the_files_sparse_events(small_file, tmp_path):
