@@ -26,7 +26,7 @@ ensembles:
     L: [16, 24]
     R: {start: 0.1, stop: 0.3, step: 0.1}
     samples: {16: 4, 24: 3}
-  - {dim: 2, L: 16, R: [0.6, 0.00001], samples: 2, stop: gamma_max}
+  - {dim: 2, L: 16, R: [0.6, 0.00001, 0.123456789012], samples: 2, stop: gamma_max}
 """
 
 RT = """
@@ -39,7 +39,7 @@ precision: float32
 output: rt.h5
 ensembles:
   - {dim: 2, L: [8, 16], R: 0.3, M: {start: 0.8, stop: 1.0, step: 0.1}, samples: 3}
-  - {dim: 2, L: 16, R: 0.5, M: [1.7, 1.9], samples: 2, stop: dn_final}
+  - {dim: 2, L: 16, R: 0.5, M: [1.7, 1.9, 1.87654321], samples: 2, stop: dn_final}
 """
 
 
@@ -62,8 +62,9 @@ def test_members(tmp_path):
     assert m[(2, 16, 0.1)] == 4 and m[(2, 24, 0.3)] == 3 and m[(2, 16, 1e-05)] == 2
     assert sum(m.values()) == job.n_tasks == len(job.tasks())
     rt = _job(tmp_path, RT, "rt.yaml")
+    # M values: the control
     assert set(rt.members()) == {(2, 8, 0.8), (2, 8, 0.9), (2, 8, 1.0), (2, 16, 0.8), (2, 16, 0.9),
-                                 (2, 16, 1.0), (2, 16, 1.7), (2, 16, 1.9)}  # M values: the control
+                                 (2, 16, 1.0), (2, 16, 1.7), (2, 16, 1.9), (2, 16, 1.87654321)}
 
 
 def test_member_ensemble(tmp_path):
