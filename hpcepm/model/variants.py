@@ -78,8 +78,9 @@ class Variant:
         return 1.0 / float(M) if self.uses_M else float(R)
 
     def seed_value(self, R: float, M: float | None) -> float:
-        """The value a task's seed (and an analysis point's bootstrap stream) is keyed by: R or M."""
-        return float(M) if self.uses_M else float(R)
+        """The value a task's seed (and an analysis point's bootstrap stream) is keyed by: the control
+        value (seed value = control_value(R, M))."""
+        return self.control_value(R, M)
 
     def control_value(self, R: float, M: float | None) -> float:
         """The value of the scanned control parameter of a row (R, M): R, or M when control is 'M'."""
@@ -217,8 +218,7 @@ def axis_value(name: str, R: float, M: float) -> float:
 
 def seed_value(name: str, R: float, M: float) -> float:
     """The value a row's seed and bootstrap stream are keyed by (R for an undeclared name)."""
-    v = find(name)
-    return v.seed_value(R, M) if v is not None else float(R)
+    return control_value(name, R, M)
 
 
 def control_value(name: str, R: float, M: float) -> float:
