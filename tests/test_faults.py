@@ -31,7 +31,7 @@ import pytest
 from hpcepm.cli.common import EXIT_OK, EXIT_STORAGE, EXIT_USAGE
 from hpcepm.job import limits, parse_job
 from hpcepm.results import hdf5 as st
-from hpcepm.results import layout
+from hpcepm.results import layout, sidecar
 
 REFUSAL = fh.mount_refusal()
 needs_mount = pytest.mark.skipif(REFUSAL is not None, reason=str(REFUSAL))
@@ -483,31 +483,41 @@ def test_workers_memory_convention(tmp_path):
     assert limits.local_workers(1) == 1
 
 
-def test_checkpoint_size_convention(tmp_path):
-    """checkpoint_bytes (32 N + 4 N S + 64 KiB, whole blocks) bounds the real checkpoint files."""
+@pytest.mark.parametrize("dim,L,precision,snaps,aval", [
+    (2, 16, "float64", (), False), (2, 64, "float32", (0.05, 0.1), True), (2, 256, "float64", (0.1,), False),
+    (3, 16, "float32", (0.05,), False), (3, 24, "float64", (0.05, 0.1), True),
+])
+def test_checkpoint_size_convention(tmp_path, dim, L, precision, snaps, aval):
+    """sidecar.checkpoint_bytes (the saved state, array by array, + 400 B per npz entry) bounds the real
+    checkpoint file, within 10 % + 64 KiB (+ the records' bound): 2D and 3D, float64 and float32,
+    snapshots, avalanches."""
     from hpcepm.model.engine import Simulation
+    from hpcepm.model.memory import avalanche_bound
     from hpcepm.model.sample import SampleParams
 
-    for L in (16, 64, 256):
-        p = SampleParams(dim=2, L=L, R=0.3, gamma_max=1.0, dgamma=0.01)
-        sim = Simulation(p, np.random.SeedSequence(1))
-        sim.advance(0.1)
-        path = st.save_checkpoint(tmp_path / "o.h5", (2, L, 0.3, float("nan"), 0), sim.save_state(), "h")
-        real = path.stat().st_size
-        assert real <= limits.checkpoint_bytes(p) <= 1.6 * real + 96 * 1024, (L, real)
+    p = SampleParams(dim=dim, L=L, R=0.3, gamma_max=1.0, dgamma=0.01, precision=precision, snapshots=snaps,
+                     avalanches=aval)
+    sim = Simulation(p, np.random.SeedSequence(1))
+    sim.advance(0.15)
+    path = st.save_checkpoint(tmp_path / "o.h5", (dim, L, 0.3, float("nan"), 0), sim.save_state(), "h")
+    real = path.stat().st_size
+    est = sidecar.checkpoint_bytes(p)
+    records = 40 * avalanche_bound(p.N, p.gamma_max) if aval else 0  # the bound at the end of the run
+    assert real <= est <= 1.1 * real + 64 * 1024 + records, (real, est)
 
 
 def test_avalanche_list_convention(tmp_path):
-    """avalanche_bytes (128 + 40 (N gamma_max + 1), whole blocks) bounds the real lists; 0 when not kept."""
+    """avalanche_bytes (128 + 40 x model.memory.avalanche_bound(N, gamma_max)) bounds the real lists; 0
+    when not kept."""
     from hpcepm.model.engine import run as run_engine
     from hpcepm.model.sample import SampleParams
 
-    for L in (8, 32):
-        p = SampleParams(dim=2, L=L, R=0.3, gamma_max=1.0, dgamma=0.01, avalanches=True)
-        path = st.save_avalanches(tmp_path / "o.h5", (2, L, 0.3, float("nan"), 0),
+    for dim, L in ((2, 4), (2, 8), (2, 32), (3, 8)):
+        p = SampleParams(dim=dim, L=L, R=0.3, gamma_max=2.0, dgamma=0.01, avalanches=True)
+        path = st.save_avalanches(tmp_path / "o.h5", (dim, L, 0.3, float("nan"), 0),
                                   run_engine(p, np.random.SeedSequence(2)).avalanches)
-        assert path.stat().st_size <= limits.avalanche_bytes(p)
-    assert limits.avalanche_bytes(SampleParams(dim=2, L=8, R=0.3)) == 0
+        assert path.stat().st_size <= sidecar.avalanche_bytes(p), (dim, L)
+    assert sidecar.avalanche_bytes(SampleParams(dim=2, L=8, R=0.3)) == 0
 
 
 def test_file_blocks_convention():

@@ -208,16 +208,23 @@ def test_model_hash_formula(tmp_path: Path) -> None:
 
 
 def test_memory_per_worker_formula() -> None:
-    """model/memory.py's parts (2D L = 1024, float64, plain kernel rows) plus the start-up temporaries."""
+    """model/memory.py's held arrays (2D L = 1024, float64, plain kernel rows) plus the largest transient,
+    here the resume (the loaded state and one read buffer of its largest array)."""
     p = SampleParams(dim=2, L=1024, R=0.5)
-    N, n_half = 1024**2, 1024 * 513
-    held = 16 * N + 8 * N + 4 * N + 8 * 65536 + (8 * N + 8 * n_half) + 8 * (N + 3 * n_half) + 16 * 1024
-    assert memory_per_worker(p) == held + 24 * N
-    # float32 (at most 2^18 sites, sample.FLOAT32_MAX_N): 2D L = 512, plain kernel rows too
+    N, n_half, k2, K1 = 1024**2, 1024 * 513, 2 * 1024**2 // 16, 201
+    small = 16 * K1 + 8 * 2 * 1024
+    held = (16 * N + 8 * N + 8 * k2 + 8 * k2 + 4 * N + small + 8 + (8 * N + 8 * n_half) + 8 * (N + 3 * n_half)
+            + 16 * 1024 + (1 << 20))
+    state = 16 * N + 8 * k2 + 4 * N + 8 + small + 16 * 1024 + (16 << 10)
+    assert memory_per_worker(p) == held + state + 8 * N
+    # float32 (at most 2^18 sites, sample.FLOAT32_MAX_N): 2D L = 512, plain kernel rows too; 2 snapshots
     p32 = SampleParams(dim=2, L=512, R=0.5, precision="float32", snapshots=(0.1, 0.2))
-    N, n_half = 512**2, 512 * 257
-    held32 = 8 * N + 8 * N + 12 * N + 8 * 65536 + 4 * N + 4 * (N + 3 * n_half) + 16 * 512
-    assert memory_per_worker(p32) == held32 + 24 * N
+    N, n_half, B = 512**2, 512 * 257, 65536
+    small = 16 * K1 + 8 * 2 * 512
+    held32 = (8 * N + 8 * N + 8 * N // 8 + 8 * B + 12 * N + small + 8 + 4 * N + 4 * (N + 3 * n_half)
+              + 16 * 512 + (1 << 20))
+    state32 = 8 * N + 8 * B + 12 * N + 8 + small + 16 * 512 + (16 << 10)
+    assert memory_per_worker(p32) == held32 + state32 + 8 * N  # the largest array: the snapshot counts
 
 
 # ------------------------------------------------------------------ seeds and the model hash under changes

@@ -40,39 +40,75 @@ ENV = {**os.environ, "OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONF
 
 
 @pytest.mark.parametrize(
-    "dim,L,variant,snaps,aval",
+    "dim,L,variant,snaps,aval,precision",
     [
-        (2, 64, "standard", 0, False),  # plane table
-        (2, 128, "standard", 2, True),  # row loops, snapshots, avalanche marks
-        (3, 16, "random_thresholds", 0, False),
-        (3, 12, "standard", 1, False),
+        (2, 64, "standard", 0, False, "float64"),  # plane table
+        (2, 128, "standard", 2, True, "float64"),  # doubled rows, snapshots, avalanche marks
+        (2, 256, "standard", 1, False, "float32"),  # float32: doubled rows of the float32 copy of g
+        (3, 16, "random_thresholds", 0, False, "float64"),
+        (3, 12, "standard", 1, False, "float32"),
     ],
 )
-def test_memory_inventory_matches_the_engine(dim, L, variant, snaps, aval):
-    """The planner's persistent memory is the engine's own declaration (hpcepm.model.memory, checked
-    against the engine's arrays by the engine's tests) plus the recorder's two grid curves."""
+def test_memory_inventory_matches_the_engine(dim, L, variant, snaps, aval, precision):
+    """model.memory's held arrays against a real engine's: the fields, sites, draw blocks and recorder
+    arrays exactly (before any step grows them), the kernel tables and FFT buffers at least as large as
+    the propagator's own (Propagator.table_bytes)."""
     from hpcepm.model import memory as engine_memory
 
-    K = 20
-    inv = {
-        i.name: i.nbytes
-        for i in memory.inventory(dim, L, variant=variant, snapshots=snaps, avalanches=aval, K=K)
-        if i.phase == "persistent"
-    }
-    parts = engine_memory.engine_bytes(dim, L, "float64", snaps, aval, variant == "random_thresholds")
-    assert sum(inv.values()) == parts["total"] + 16 * (K + 1)
-    assert inv["fields"] == 16 * L**dim and inv["grid curves"] == 16 * (K + 1)
+    est = memory.estimate(dim, L, variant=variant, snapshots=snaps, avalanches=aval, K=20,
+                          precision=precision)
+    part = {}
+    for a in est.arrays:
+        if a.phase == "held":
+            part[a.name] = part.get(a.name, 0) + a.nbytes
+    rt = variant == "random_thresholds"
+    p = SampleParams(dim=dim, L=L, R=0.45, variant=variant, M=0.9 if rt else None, gamma_max=0.2,
+                     dgamma=0.01, precision=precision, avalanches=aval,
+                     snapshots=tuple(0.2 * (i + 1) / (snaps + 1) for i in range(snaps)))
+    sim = Simulation(p, 0)
+    rec = sim.rec
+    assert part["s, th"] == sim.s.nbytes + sim.th.nbytes
+    assert part["sites (int64)"] == sim._sites.nbytes
+    assert part["eta block"] >= sim._eta.buf.nbytes and part["threshold block"] >= sim._z.buf.nbytes
+    assert part["increments d"] >= sim._d.nbytes
+    assert part["yield counts (int32)"] == rec.counts.nbytes
+    assert part["snapshot counts (int32)"] == rec.snap_counts.nbytes
+    assert part["avalanche marks (int64)"] == rec.mark.nbytes
+    curves = rec.sig_grid.nbytes + rec.n_grid.nbytes + rec.line_counts.nbytes
+    assert part["grid curves, line counts"] == curves
+    sim.prop.apply_fft(sim.s, sim._sites, sim._d, 0)  # the FFT plan every run builds (adds zero)
+    tables = part["layout table"] + part["real buffer, half-spectrum, Ghat / N"] + part["row minima"]
+    assert tables >= sim.prop.table_bytes()
+    if precision == "float64":
+        from hpcepm.model.kernel import make_kernel
+
+        k = make_kernel(dim, L)
+        assert part["g, Ghat (make_kernel)"] == k.g.nbytes + k.ghat.nbytes
+    else:
+        assert part["g, Ghat (make_kernel)"] == 0  # float32 keeps only its tables
+    assert sum(part.values()) == est.held == engine_memory.held_bytes(est.arrays)
 
 
-def test_memory_checkpoint_transient_is_the_saved_state():
-    """The checkpoint transient counts the arrays save_state copies (within the small ones left out)."""
-    p = SampleParams(dim=2, L=64, R=0.3, gamma_max=0.2, dgamma=0.01)
-    sim = Simulation(p, np.random.SeedSequence(3))
-    sim.advance(0.05)
-    state = sim.save_state()
-    big = sum(a.nbytes for a in state.values() if a.size >= 64 * 64)
-    est = next(i.nbytes for i in memory.inventory(2, 64, K=20) if i.phase == "checkpoint")
-    assert big == est
+def test_memory_state_is_the_saved_state():
+    """model.memory.state_arrays against save_state: the large arrays exactly, the rest within
+    STATE_SMALL; for float64 and float32, with snapshots and avalanches."""
+    from hpcepm.model import memory as engine_memory
+
+    for precision, snaps, aval in (("float64", (), False), ("float32", (0.05, 0.1), True)):
+        p = SampleParams(dim=2, L=64, R=0.3, gamma_max=0.2, dgamma=0.01, precision=precision,
+                         snapshots=snaps, avalanches=aval)
+        sim = Simulation(p, np.random.SeedSequence(3))
+        sim.advance(0.15)
+        state = sim.save_state()
+        decl = {a.name: a.nbytes for a in engine_memory.state_arrays(p)}
+        assert decl["s"] == state["s"].nbytes and decl["th"] == state["th"].nbytes
+        assert decl["yield counts (int32)"] == state["rec_counts"].nbytes
+        assert decl["snapshot counts (int32)"] == state["rec_snap_counts"].nbytes
+        assert decl["avalanche marks (int64)"] == state["rec_mark"].nbytes
+        assert decl["eta block"] >= state["eta_buf"].nbytes
+        assert decl["threshold block"] >= state["z_buf"].nbytes
+        assert decl["avalanche records"] >= state["rec_avalanches"].nbytes
+        assert sum(a.nbytes for a in state.values()) <= sum(decl.values())
 
 
 def test_memory_peak_rss_within_15_percent(tmp_path):
@@ -89,20 +125,35 @@ def test_memory_peak_rss_within_15_percent(tmp_path):
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout.strip().splitlines()[-1])
     est = memory.estimate(2, 512, baseline=r["baseline_rss"], K=r["K"]).peak
-    assert abs(est / r["peak_rss"] - 1) < 0.15, (est, r)
+    assert r["peak_rss"] <= est < 1.15 * r["peak_rss"], (est, r)
 
 
 def test_job_peak_adds_the_caches_of_larger_shapes():
-    """Largest first: while the smaller shape runs, the larger one's kernel and FFT plan stay cached."""
-    big, small = memory.estimate(2, 256), memory.estimate(2, 128)
-    peak, where = memory.job_peak_bytes([(2, 128), (2, 256)])
-    inv = {i.name: i.nbytes for i in big.items}
-    cached = inv["kernel"] + inv["fft"]  # the engine's kernel (and table) and FFT buffers, model.memory
-    assert peak == max(big.peak, small.peak + cached)
+    """Largest first: while a smaller shape runs, the larger ones' kernels (16 cached), tables (2) and FFT
+    buffers (4) stay cached: model.memory.CACHED, the engine's lru sizes."""
+    from hpcepm.model import kernel, propagator
+    from hpcepm.model.memory import CACHED
+
+    assert CACHED == {"kernel": kernel.make_kernel.cache_info().maxsize,
+                      "table": propagator._table.cache_info().maxsize,
+                      "fft": propagator._fft_plan.cache_info().maxsize}
+    ps = [SampleParams(dim=2, L=L, R=0.3) for L in (32, 64, 128, 256, 512)]
+    est = {p.L: memory.estimate_task(p) for p in ps}
+    peak, where = memory.job_peak_bytes(ps[::-1])
+    kern = {L: e.cached["kernel"] for L, e in est.items()}
+    fft = {L: e.cached["fft"] for L, e in est.items()}
+    table = {L: e.cached["table"] for L, e in est.items()}
+    order = [512, 256, 128, 64, 32]  # largest first
+    want = max(est[L].peak + sum(kern[b] for b in order[:i])  # 16 kernels: all of these
+               + sum(fft[b] for b in order[max(0, i - 3):i]) + sum(table[b] for b in order[max(0, i - 1):i])
+               for i, L in enumerate(order))
+    assert peak == want and want > est[32].peak + kern[512]
+    assert memory.job_peak_bytes(ps[-1:])[0] == est[512].peak
 
 
 def test_result_file_size_matches_a_real_file(tmp_path):
-    """result_file_bytes against the file the store creates (rows allocated at creation) within 10 %."""
+    """The planner's result-file size against the file the store creates (rows allocated at creation),
+    within 10 %."""
     text = """
 name: size
 seed: 1
@@ -119,7 +170,9 @@ ensembles:
     info = st.JobInfo(job.name, job.text, job.model_hash(), job.variant, job.seed)
     st.open_store(tmp_path / "out.h5", info, job.tasks(), None).close()
     real = (tmp_path / "out.h5").stat().st_size
-    pred = memory.result_file_bytes([(2, 8, 1350), (2, 16, 1350)], K=100)
+    from hpcepm.campaign.preflight import file_bytes
+
+    pred = file_bytes(job, {(2, 8): 1350, (2, 16): 1350})  # the planner's (layout.file_bytes)
     assert abs(pred / real - 1) < 0.10, (pred, real)
 
 

@@ -3,12 +3,15 @@
 `check_output_path(output)`: a clear refusal (ValueError, exit 2) for an output below a regular file, in
 a read-only or unwritable folder, or an existing output this user may not read and write.
 
-`need_new` / `need_existing` add up what the run will write on the output's file system (hpcepm.job.limits
-has the per-file estimates):
+`need_new` / `need_existing` add up what the run will write on the output's file system (the per-file
+estimates are hpcepm.results.layout's and hpcepm.results.sidecar's, each file beside the result file
+rounded to whole blocks by hpcepm.job.limits.blocks):
 
     result file      layout.file_bytes of the job (or of the extended file, written as a copy)
-    checkpoints      one per running task (the workers, at most the tasks left) of the largest lattice
-    avalanche lists  one per task left, when the job keeps them (snapshots are inside the result file)
+    checkpoints      sidecar.checkpoint_bytes, one per running task (the workers, at most the tasks
+                     left) of the largest lattice
+    avalanche lists  sidecar.avalanche_bytes, one per task left, when the job keeps them (snapshots are
+                     inside the result file)
     inodes           one per file, plus the lock, the folders and a temporary
 
 and `check_space(output, need)` refuses (ValueError, exit 2) when the free space or the free inodes of
@@ -26,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..job import limits
-from ..results import layout, schema
+from ..results import layout, schema, sidecar
 from ..tools.storage import existing_dir, human, space
 
 
@@ -81,11 +84,11 @@ def _side_files(need: Need, params: Mapping[tuple[int, int], object], left: Mapp
     if not todo:
         return
     sizes = [k for k, n in left.items() if n]
-    biggest = max(sizes, key=lambda k: limits.checkpoint_bytes(params[k]))
+    ckpt = {k: limits.blocks(sidecar.checkpoint_bytes(params[k])) for k in sizes}
     running = _running(workers, todo)
-    need.add(f"checkpoints of {running} running task(s)", running * limits.checkpoint_bytes(params[biggest]),
-             running + 2)
-    aval = sum(n * limits.avalanche_bytes(params[k]) for k, n in left.items())
+    need.add(f"checkpoints of {running} running task(s)", running * max(ckpt.values()), running + 2)
+    aval = sum(n * limits.blocks(sidecar.avalanche_bytes(params[k])) for k, n in left.items()
+               if params[k].avalanches)
     if aval:
         need.add(f"avalanche lists of {todo} task(s)", aval, todo + 1)
 

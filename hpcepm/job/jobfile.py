@@ -19,7 +19,9 @@ Conventions (each pinned by a test of the same name in tests/test_job.py):
                                   float64 model with any threads = 1 .. LEGACY_MAX_THREADS
     threads override              HPCEPM_THREADS (environment), when set, replaces `threads` in load_job /
                                   parse_job; Job.with_threads(n) does it in code
-    memory per worker             model.memory.engine_bytes(...)["total"] + TRANSIENT_PER_SITE * N
+    memory per worker             model.memory.worker_bytes(params): the arrays held while a task runs
+                                  plus the largest transient (setup, checkpoint, resume, result), array
+                                  by array in the job's precision (model/memory.py's docstring)
 
     variant revision              the declared variant's revision (hpcepm.model.variants) joins the
                                   model part as "variant_revision" when > 0, so a file written before a

@@ -12,15 +12,12 @@ Conventions (each pinned by a test of the same name in tests/test_faults.py):
     workers' memory     workers on one machine x memory_per_worker of the largest lattice
                         (hpcepm.job.jobfile.memory_per_worker, the one per-worker estimate)
                         <= the machine's physical memory
-    checkpoint size     32 B x N + 4 B x N x S + 64 KiB per running task, N = L^D, S snapshots
-                        (measured: 28.3 B per site at L = 256 in 2D, plus the engine's 4096-value
-                        random-number buffers)
-    avalanche list      128 B + 40 B x (N gamma_max + 1) per task whose list is kept (measured: at most
-                        0.13 N gamma_max avalanches, of 40 bytes each, for L = 8..64)
     file blocks         every file beside the result file takes whole 4 KiB blocks
 
-All are upper estimates: the pre-flight (hpcepm.campaign.preflight) compares their sums with the free
-space of the output's file system.
+The sizes of the checkpoints and avalanche lists are hpcepm.results.sidecar's (checkpoint_bytes,
+avalanche_bytes), the result file's hpcepm.results.layout.file_bytes; the pre-flight
+(hpcepm.campaign.preflight) rounds each to whole blocks and compares their sums with the free space of
+the output's file system.
 """
 
 from __future__ import annotations
@@ -33,8 +30,6 @@ from .jobfile import Job, JobError, memory_per_worker, physical_memory
 
 MAX_TASKS = 1_000_000
 BLOCK = 4096
-CKPT_BYTES_PER_SITE, CKPT_BYTES_FIXED = 32, 64 * 1024
-AVALANCHE_RECORD, NPY_HEADER = 40, 128
 
 
 def _values(e: Any) -> tuple[float, ...]:
@@ -77,25 +72,13 @@ def check_task_count(job: Job, limit: int = MAX_TASKS) -> int:
 
 
 def params_by_size(job: Job) -> dict[tuple[int, int], Any]:
-    """One SampleParams per (D, L) of the job (what the size estimates need: N, snapshots, gamma_max)."""
+    """One SampleParams per (D, L) of the job (what the size estimates need: N, precision, snapshots,
+    avalanches, gamma_max)."""
     out = {}
     for e in job.ensembles:
         for L in e.L:
             out.setdefault((e.dim, L), job.params(e.dim, L, _values(e)[0], R=e.R[0]))
     return out
-
-
-def checkpoint_bytes(params: Any) -> int:
-    """Upper estimate of one checkpoint file (module docstring)."""
-    N = int(params.N)
-    return blocks(CKPT_BYTES_PER_SITE * N + 4 * N * len(params.snapshots) + CKPT_BYTES_FIXED)
-
-
-def avalanche_bytes(params: Any) -> int:
-    """Upper estimate of one task's avalanche list file (0 when the job keeps none)."""
-    if not params.avalanches:
-        return 0
-    return blocks(NPY_HEADER + AVALANCHE_RECORD * (int(params.N) * float(params.gamma_max) + 1))
 
 
 def local_workers(size: int) -> int:
@@ -138,6 +121,6 @@ def _gib(b: float) -> str:
 
 
 __all__ = [
-    "MAX_TASKS", "task_counts", "check_task_count", "params_by_size", "checkpoint_bytes", "avalanche_bytes",
-    "local_workers", "check_workers_memory", "check_image_memory", "blocks",
+    "MAX_TASKS", "task_counts", "check_task_count", "params_by_size", "local_workers", "check_workers_memory",
+    "check_image_memory", "blocks",
 ]

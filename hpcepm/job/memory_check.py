@@ -6,8 +6,7 @@ from __future__ import annotations
 import os
 from typing import TYPE_CHECKING
 
-from ..model import variants
-from ..model.memory import TRANSIENT_PER_SITE, engine_bytes
+from ..model.memory import worker_bytes
 from ..model.sample import SampleParams
 from .errors import JobError
 
@@ -16,11 +15,9 @@ if TYPE_CHECKING:
 
 
 def memory_per_worker(params: SampleParams) -> int:
-    """Estimated bytes one worker needs for one task: what the engine holds (model/memory.py) plus the
-    start-up temporaries."""
-    held = engine_bytes(params.dim, params.L, params.precision, len(params.snapshots), params.avalanches,
-                        variants.get(params.variant).renews_thresholds)["total"]
-    return held + TRANSIENT_PER_SITE * params.N
+    """Upper estimate of the bytes one worker needs for one task (above the libraries): what it holds plus
+    its largest transient, hpcepm.model.memory.worker_bytes (array by array, with the precision)."""
+    return worker_bytes(params)
 
 
 def physical_memory() -> int | None:

@@ -1,26 +1,63 @@
-"""What one engine holds in memory, and the kernel layout that sets part of it (no numba imported here:
-the job validation uses it).
+"""What one campaign worker holds in memory, array by array, and the kernel layout that sets part of it.
+The one home of these sizes: the job's memory check (hpcepm.job.jobfile.memory_per_worker), the planner
+(hpcepm.plan.memory) and the checkpoint size (hpcepm.results.sidecar.checkpoint_bytes) ask here. No numba
+imported here (the job validation uses it).
 
-Bytes per site for N = L^D sites, item = 8 (float64) or 4 (float32), N_h = N / L (L // 2 + 1) the
-half-spectrum, S snapshots, B = min(max(N, 4096), 65536) draws per block:
+N = L^D sites, item = 8 (float64) or 4 (float32), N_h = N / L (L // 2 + 1) the half-spectrum, S
+snapshots, K1 grid strains, B = draw_block(N) draws per block, k = N // STEP_FRACTION the largest
+avalanche step allowed for (measured: at most 128 sites at 2D L = 256, 256 at L = 512, i.e. < N / 1000),
+A = avalanche_bound(N, gamma_max) avalanche records (with avalanches: true only):
 
-    fields        2 item N                  stresses s, thresholds th
-    sites         8 N                       this step's yielding sites / the scan's output (int64)
-    recorder      4 N (S + 1) [+ 8 N]       per-site yield counts, snapshots [avalanche marks]
-    draws         8 B [x 2]                 eta block [threshold block, random_thresholds]
-    kernel        float64: 8 N + 8 N_h      the cached kernel g and Ghat (float32: not kept)
-                  + layout table            rows: 0 (float64 uses g) / item N (float32);
-                                            doubled rows: 2 item N; plane table: 2 L item N
-    fft           item (N + 3 N_h)          real buffer, complex half-spectrum, Ghat / N
+    held (while a task runs)                                    bytes
+      fields     s, th                                          2 item N
+      sites      this step's yielding / unstable sites (int64)  8 N
+      steps      the increments d (float64, grown per step)     8 min(N, max(64, 2 k))
+      draws      eta block [threshold block: random_thresholds] 8 max(B, 2 k) [x 2]
+      recorder   yield counts (int32), snapshot counts,         4 N (S + 1) + 16 K1 + 8 D L
+                 grid curves, line counts
+                 [avalanche marks (int64) and list]             [+ 8 N + PY_RECORD A]
+      kernel     g and Ghat (float64 only: make_kernel's cache) 8 N + 8 N_h
+                 + the layout's table                           rows: 0 (float64 reads g) / item N;
+                                                                doubled rows 2 item N; planes 2 L item N
+      fft        real buffer, complex half-spectrum, Ghat / N   item (N + 3 N_h)
+      rows       row minima (engine, chunked FFT path)          16 N / L
+      small      Python objects, FFTW plan objects, counters    SMALL_BYTES
+
+    transients (each on top of what is held then; the largest one counts)
+      setup       the variant's float64 start and its temporaries, made before the FFT buffers exist:
+                  SETUP_PER_SITE[variant] N (+ 8 N for float32: the float64 copy that is rounded)
+                  + SETUP_FIXED[variant] - fft
+      checkpoint  save_state's copies (the state, below) + its largest array once more (np.savez
+                  writes each array through one buffer of at most NPY_BUFFER bytes)
+      resume      the loaded state + its largest array once more (np.load reads an array whole)
+      result      a float64 temporary 8 N + twice the snapshot counts 4 S N and the records 40 A
+                  (the Result, and its pickled copy sent to rank 0)
+
+    state (save_state: what a checkpoint holds; state_bytes)
+      2 item N + 8 x (each draw block) + 4 N (S + 1) + [8 N + 40 A | 8] + 16 K1 + 8 D L + 16 L
+      + STATE_SMALL (parameters, scalars, generator states)
+
+    worker_bytes = held + max(transients)
+
+A worker also keeps what its caches hold of the shapes it ran before (CACHED: the lru sizes of
+kernel.make_kernel, propagator's kernel tables and FFT plans): hpcepm.plan.memory adds those.
 
 The doubled rows and the plane table are used only at the sizes where they pay (choose_layout), so at
-the paper's sizes (2D L >= 256, 3D L >= 64) a float64 worker holds ~60 bytes per site and a float32
-one ~34 (hpcepm 0.1: ~112). Measured as RSS after a run with FFT steps, above the ~185 MB of Python,
-numba and FFTW: 58.7 / 35.9 bytes per site at 2D L = 2048 (float64 / float32; 0.1: 100.7), 69.0 / 47.7
-at 3D L = 128 (0.1: 100.6); the peak was at most 11 bytes per site higher (start-up temporaries).
+the paper's sizes (2D L >= 256, 3D L >= 64) a float64 worker holds ~62 bytes per site and a float32
+one ~36 (hpcepm 0.1: ~112). Measured with tracemalloc (numpy's arrays; tests/test_memory_sizes.py pins
+held, peak and transients against a real engine): held after a run 68.7 bytes per site at 2D L = 256
+float64 (arrays 68.2 + 31 KiB), 63.1 at L = 512 (62.1 + 260 KiB: the chunked FFT's plan objects); the
+largest transient was the checkpoint (+36.6 / +30.2 bytes per site), the setup +24 (standard), +29
+(force_balanced), +65 (force_balanced_copula, plus its 2.5 MB CDF tables), +8 more in float32. As RSS
+above the ~185 MB of Python, numba and FFTW: 58.7 / 35.9 bytes per site at 2D L = 2048 (float64 /
+float32; 0.1: 100.7), 69.0 / 47.7 at 3D L = 128 (0.1: 100.6).
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
 
 LAYOUT_ROWS, LAYOUT_ROWS2, LAYOUT_PLANES = 0, 1, 2
 # The plane table holds 2 L N entries; used while it is <= PLANE_TABLE_MAX_BYTES, in 2D only for
@@ -36,18 +73,46 @@ PLANE_TABLE_2D_L = 128
 ROWS2_MAX_BYTES = 512 << 10
 MIN_BLOCK = 4096  # random draws per block: max(N, MIN_BLOCK) up to MAX_BLOCK (grown for larger steps)
 MAX_BLOCK = 1 << 16
-# Start-up temporaries (the float64 initial state, the kernel's construction) and allocator slack: peak
-# RSS above the libraries' was held + 0..11 bytes per site (2D L = 2048, 3D L = 128, both precisions).
-TRANSIENT_PER_SITE = 24
+# The largest avalanche step allowed for, as a fraction 1 / STEP_FRACTION of the sites (module docstring:
+# measured < N / 1000), for the increments and the draw blocks, which grow to twice a larger step.
+STEP_FRACTION = 16
+# Avalanche records per site and unit of strain, at most (measured: 0.13 for L = 8..64, 0.023 at 2D L =
+# 256), and the bytes of one record in the recorder's Python list (a tuple of 5 numbers; measured 173).
+AVALANCHES_PER_SITE_STRAIN = 0.2
+PY_RECORD = 208
+SMALL_BYTES = 1 << 20  # held beside the arrays (measured 31 KiB at 2D L = 256, 260 KiB at L = 512)
+STATE_SMALL = 16 << 10  # the state's parameters (JSON), scalars and generator states
+NPY_BUFFER = 16 << 20  # numpy's write buffer of np.save / np.savez (numpy.lib.format.write_array)
+# The variant's start: float64 temporaries per site on top of the fields (measured, tracemalloc: 24.0 /
+# 29.8 / 65.1 / 24.0 bytes per site, every L), plus fixed bytes (the copula's CDF tables: 2.7 MB measured).
+SETUP_PER_SITE = {"standard": 24, "force_balanced": 30, "force_balanced_copula": 66, "random_thresholds": 24}
+SETUP_FIXED = {"force_balanced_copula": 4 << 20}
+SETUP_FLOAT32 = 8
+# The lru sizes of kernel.make_kernel, propagator's kernel tables and its FFT plans (pinned by a test).
+CACHED = {"kernel": 16, "table": 2, "fft": 4}
 
 
-def _item(precision: str) -> int:
+@dataclass(frozen=True)
+class Array:
+    """One entry of the inventory: `part` as in the module docstring, `phase` 'held', 'state' or the
+    transient it belongs to."""
+
+    part: str
+    name: str
+    nbytes: int
+    phase: str
+
+
+def item_bytes(precision: str) -> int:
+    """Bytes of one field value: 4 for float32, 8 for float64."""
+    if precision not in ("float64", "float32"):
+        raise ValueError(f"precision must be float64 or float32, got {precision!r}")
     return 4 if precision == "float32" else 8
 
 
 def choose_layout(dim: int, L: int, precision: str = "float64") -> int:
     """The sparse path's kernel layout for a shape (sparse.py): a speed choice only, never a bit."""
-    item = _item(precision)
+    item = item_bytes(precision)
     N = L**dim
     if 2 * L * N * item <= PLANE_TABLE_MAX_BYTES and (dim == 3 or L < PLANE_TABLE_2D_L):
         return LAYOUT_PLANES
@@ -58,27 +123,140 @@ def draw_block(N: int) -> int:
     return min(max(N, MIN_BLOCK), MAX_BLOCK)
 
 
-def engine_bytes(dim: int, L: int, precision: str = "float64", snapshots: int = 0,
-                 avalanches: bool = False, random_thresholds: bool = False) -> dict[str, int]:
-    """Bytes one engine holds while it runs, by part (module docstring); 'total' is their sum."""
-    item = _item(precision)
-    N = L**dim
-    n_half = N // L * (L // 2 + 1)
+def avalanche_bound(N: int, gamma_max: float) -> int:
+    """Avalanche records of one task, at most: ceil(AVALANCHES_PER_SITE_STRAIN N gamma_max) + 16."""
+    return math.ceil(AVALANCHES_PER_SITE_STRAIN * N * float(gamma_max)) + 16
+
+
+def _largest_step(N: int) -> int:
+    return max(1, N // STEP_FRACTION)
+
+
+def _block(N: int) -> int:
+    return max(draw_block(N), 2 * _largest_step(N))
+
+
+def _table_bytes(dim: int, L: int, precision: str) -> int:
+    item, N = item_bytes(precision), L**dim
     layout = choose_layout(dim, L, precision)
     if layout == LAYOUT_PLANES:
-        table = 2 * L * N * item
-    elif layout == LAYOUT_ROWS2:
-        table = 2 * N * item
-    else:
-        table = 0 if item == 8 else N * item
-    parts = {
-        "fields": 2 * item * N,
-        "sites": 8 * N,
-        "recorder": 4 * N * (snapshots + 1) + (8 * N if avalanches else 0),
-        "draws": 8 * draw_block(N) * (2 if random_thresholds else 1),
-        "kernel": (8 * N + 8 * n_half if item == 8 else 0) + table,
-        "fft": item * (N + 3 * n_half),
-        "rows": 2 * 8 * (N // L),  # row minima of the margin (engine and FFT path)
-    }
+        return 2 * L * N * item
+    if layout == LAYOUT_ROWS2:
+        return 2 * N * item
+    return 0 if item == 8 else N * item
+
+
+def _held(dim: int, L: int, precision: str, snapshots: int, avalanches: bool, random_thresholds: bool,
+          K1: int, records: int) -> list[Array]:
+    item, N = item_bytes(precision), L**dim
+    n_half = N // L * (L // 2 + 1)
+    draws = 8 * _block(N)
+    H = "held"
+    out = [
+        Array("fields", "s, th", 2 * item * N, H),
+        Array("sites", "sites (int64)", 8 * N, H),
+        Array("steps", "increments d", 8 * min(N, max(64, 2 * _largest_step(N))), H),
+        Array("draws", "eta block", draws, H),
+        Array("draws", "threshold block", draws if random_thresholds else 0, H),
+        Array("recorder", "yield counts (int32)", 4 * N, H),
+        Array("recorder", "snapshot counts (int32)", 4 * N * snapshots, H),
+        Array("recorder", "grid curves, line counts", 16 * K1 + 8 * dim * L, H),
+        Array("recorder", "avalanche marks (int64)", 8 * N if avalanches else 8, H),
+        Array("recorder", "avalanche list", PY_RECORD * records if avalanches else 0, H),
+        Array("kernel", "g, Ghat (make_kernel)", 8 * N + 8 * n_half if item == 8 else 0, H),
+        Array("kernel", "layout table", _table_bytes(dim, L, precision), H),
+        Array("fft", "real buffer, half-spectrum, Ghat / N", item * (N + 3 * n_half), H),
+        Array("rows", "row minima", 2 * 8 * (N // L), H),
+    ]
+    return out
+
+
+def _state(dim: int, L: int, precision: str, snapshots: int, avalanches: bool, random_thresholds: bool,
+           K1: int, records: int) -> list[Array]:
+    item, N = item_bytes(precision), L**dim
+    draws = 8 * _block(N)
+    S = "state"
+    return [
+        Array("fields", "s", item * N, S),
+        Array("fields", "th", item * N, S),
+        Array("draws", "eta block", draws, S),
+        Array("draws", "threshold block", draws if random_thresholds else 0, S),
+        Array("recorder", "yield counts (int32)", 4 * N, S),
+        Array("recorder", "snapshot counts (int32)", 4 * N * snapshots, S),
+        Array("recorder", "avalanche marks (int64)", 8 * N if avalanches else 8, S),
+        Array("recorder", "avalanche records", 40 * records if avalanches else 0, S),
+        Array("recorder", "grid curves, line counts, line means", 16 * K1 + 8 * dim * L + 16 * L, S),
+        Array("small", "parameters, scalars, generator states", STATE_SMALL, S),
+    ]
+
+
+def _shape_of(params: Any) -> tuple:
+    """(dim, L, precision, S, avalanches, random_thresholds, K1, records, variant) of a SampleParams."""
+    from . import variants
+
+    rt = variants.get(params.variant).renews_thresholds
+    K1 = int(round(float(params.gamma_max) / float(params.dgamma))) + 1
+    records = avalanche_bound(int(params.N), params.gamma_max) if params.avalanches else 0
+    return (int(params.dim), int(params.L), params.precision, len(params.snapshots), bool(params.avalanches),
+            rt, K1, records, params.variant)
+
+
+def engine_bytes(dim: int, L: int, precision: str = "float64", snapshots: int = 0,
+                 avalanches: bool = False, random_thresholds: bool = False) -> dict[str, int]:
+    """The arrays one engine holds while it runs, by part (module docstring, 'held' without `small`; the
+    grid curves of one strain, no avalanche list); 'total' is their sum."""
+    parts: dict[str, int] = {}
+    for a in _held(dim, L, precision, snapshots, avalanches, random_thresholds, 1, 0):
+        parts[a.part] = parts.get(a.part, 0) + a.nbytes
     parts["total"] = sum(parts.values())
     return parts
+
+
+def state_arrays(params: Any) -> list[Array]:
+    """The arrays of the engine's saved state (save_state, a checkpoint's content) for `params`."""
+    dim, L, precision, S, aval, rt, K1, records, _ = _shape_of(params)
+    return _state(dim, L, precision, S, aval, rt, K1, records)
+
+
+def worker_arrays(params: Any) -> list[Array]:
+    """Every entry of the module docstring for one task of `params` (a SampleParams): held, the state and
+    each transient."""
+    dim, L, precision, S, aval, rt, K1, records, variant = _shape_of(params)
+    held = _held(dim, L, precision, S, aval, rt, K1, records)
+    held.append(Array("small", "Python objects, FFTW plans, counters", SMALL_BYTES, "held"))
+    state = _state(dim, L, precision, S, aval, rt, K1, records)
+    state_total = sum(a.nbytes for a in state)
+    largest = max(a.nbytes for a in state)
+    N = L**dim
+    fft = sum(a.nbytes for a in held if a.part == "fft")
+    setup = (SETUP_PER_SITE.get(variant, max(SETUP_PER_SITE.values())) * N
+             + (SETUP_FLOAT32 * N if precision == "float32" else 0) + SETUP_FIXED.get(variant, 0))
+    result = 8 * N + 2 * (4 * S * N + (40 * records if aval else 0))
+    return held + state + [
+        Array("setup", "the variant's start and temporaries (before the FFT buffers)", max(0, setup - fft),
+              "setup"),
+        Array("checkpoint", "save_state copies + one write buffer", state_total + min(largest, NPY_BUFFER),
+              "checkpoint"),
+        Array("resume", "the loaded state + one read buffer", state_total + largest, "resume"),
+        Array("result", "float64 temporary, Result and its pickled copy", result, "result"),
+    ]
+
+
+def held_bytes(arrays: list[Array]) -> int:
+    return sum(a.nbytes for a in arrays if a.phase == "held")
+
+
+def transients(arrays: list[Array]) -> dict[str, int]:
+    """Bytes of each transient phase of an inventory."""
+    out: dict[str, int] = {}
+    for a in arrays:
+        if a.phase not in ("held", "state"):
+            out[a.phase] = out.get(a.phase, 0) + a.nbytes
+    return out
+
+
+def worker_bytes(params: Any) -> int:
+    """Peak bytes one worker's arrays reach on a task of `params`: held + the largest transient (above
+    the libraries' baseline, without what its caches keep of earlier shapes)."""
+    arrays = worker_arrays(params)
+    return held_bytes(arrays) + max(transients(arrays).values())

@@ -68,7 +68,7 @@ class Row:
     core_h_hi: float
     mem_worker: int
     ckpt_bytes: int
-    file_bytes: int  # this L's rows in the result file (row bytes x tasks, chunk padding left out)
+    file_bytes: int  # this L's share of the result file: its size less that of the file without this L
     notes: list[str] = field(default_factory=list)
 
 
@@ -96,6 +96,10 @@ class Plan:
     task_seconds: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
 
+def _without(counts: dict, key: tuple[int, int]) -> dict:
+    return {k: n for k, n in counts.items() if k != key}
+
+
 def _points(job) -> dict[tuple[int, int, float], int]:
     """(dim, L, x) -> number of tasks; x = R, or M for random_thresholds."""
     rt = job.variant == "random_thresholds"
@@ -113,6 +117,9 @@ def plan_job(
     job, model: CostModel, model_source: str, slurm: SlurmShape | None = None, baseline: int | None = None
 ) -> Plan:
     """The plan of the module docstring."""
+    from ..campaign.preflight import file_bytes as job_file_bytes
+    from ..job.limits import params_by_size
+    from ..results.sidecar import checkpoint_bytes
     from .calibrate import baseline_of
     from .jobwrite import member_stop
 
@@ -120,13 +127,7 @@ def plan_job(
     pts = _points(job)
     busy = slurm.busy_cores() if slurm else 1
     threads = int(job.threads)
-    mem_kw = dict(
-        variant=job.variant,
-        snapshots=len(job.snapshots),
-        avalanches=bool(job.avalanches),
-        K=int(round(job.gamma_max / job.dgamma)),
-        precision=job.precision,
-    )
+    sizes = params_by_size(job)  # one SampleParams per (D, L): the memory and file sizes ask with it
     notes: list[str] = []
     rows: list[Row] = []
     task_secs: list[np.ndarray] = []
@@ -146,7 +147,7 @@ def plan_job(
             cvs.append(pr.cv)
             rnotes += [m for m in pr.notes if m not in rnotes]
             task_secs.append(np.full(n, pr.seconds))
-        est = memory.estimate(dim, L, baseline=base, **mem_kw)
+        est = memory.estimate_task(sizes[(dim, L)], baseline=base)
         h = threads / 3600
         rows.append(
             Row(
@@ -167,19 +168,17 @@ def plan_job(
                 lo_tot * h,
                 hi_tot * h,
                 est.peak,
-                memory.checkpoint_bytes(dim, L, **mem_kw),
-                n_tot
-                * (
-                    memory.row_bytes(mem_kw["K"])
-                    + (4 * mem_kw["snapshots"] * L**dim + 8 if mem_kw["snapshots"] else 0)
-                ),
+                checkpoint_bytes(sizes[(dim, L)]),
+                0,  # file_bytes: below, once every L's count is known
                 rnotes,
             )
         )
         notes += [m for m in rnotes if m not in notes]
-    counts = [(r.dim, r.L, r.tasks) for r in rows]
-    file_bytes = memory.result_file_bytes(counts, mem_kw["K"], mem_kw["snapshots"])
-    peak, where = memory.job_peak_bytes([(r.dim, r.L) for r in rows], baseline=base, **mem_kw)
+    counts = {(r.dim, r.L): r.tasks for r in rows}
+    file_bytes = job_file_bytes(job, counts)
+    for r in rows:  # this L's share: the file's size less that of the file without its rows
+        r.file_bytes = file_bytes - job_file_bytes(job, _without(counts, (r.dim, r.L)))
+    peak, where = memory.job_peak_bytes([sizes[(r.dim, r.L)] for r in rows], baseline=base)
     workers = slurm.workers if slurm else 1
     largest_ckpt = sorted((r.ckpt_bytes for r in rows), reverse=True)
     ckpt_space = sum(largest_ckpt[:1]) * workers

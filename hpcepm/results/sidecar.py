@@ -12,6 +12,18 @@ never changes afterwards), while these have sizes known only when a task stops o
 through a temporary and a rename (hpcepm.tools.files.atomic_write), so it exists whole or not at all; a
 failed write raises StorageFault (hpcepm.tools.storage) and removes its temporary; a temporary left by a
 killed process is removed by the next campaign on the file (remove_stale_temporaries, under the lock).
+
+Sizes (upper estimates, before the task runs; the pre-flight, hpcepm.campaign.preflight, and the planner
+ask here; each pinned by a test of the same name in tests/test_faults.py against real files):
+
+    checkpoint size     the engine's saved state, array by array (hpcepm.model.memory.state_arrays:
+                        2 item N + the draw blocks + 4 N (S + 1) + ...), plus NPZ_ENTRY_BYTES for each
+                        of at most CKPT_ENTRIES entries (zip local and central headers, the .npy header)
+    avalanche list      NPY_HEADER + AVALANCHE_DTYPE.itemsize (40 B) x the records of a task, at most
+                        hpcepm.model.memory.avalanche_bound(N, gamma_max); 0 when the job keeps none
+
+Why here and not in layout.py: layout.py sizes the result file (HDF5, built whole in memory); these are
+the files this module writes (np.savez / np.save), whose overheads belong next to the writer.
 """
 
 from __future__ import annotations
@@ -33,6 +45,9 @@ from .schema import StoreError, key_str
 log = logging.getLogger("hpcepm.store")
 
 _RESERVED = "_hpcepm_"
+NPZ_ENTRY_BYTES = 400  # zip local header + central record (zip64 extras), the .npy header: ~300 measured
+CKPT_ENTRIES = 48  # save_state's entries (41 today) and the two reserved ones, with room to spare
+NPY_HEADER = 128  # the .npy header of np.save (magic, version, dict, padding to 64 bytes)
 
 
 def lock_output(output: str | Path) -> IO[str]:
@@ -177,6 +192,22 @@ def save_avalanches(output: str | Path, key: Sequence[Any], records: np.ndarray)
     return path
 
 
+def checkpoint_bytes(params: Any) -> int:
+    """Upper estimate of one task's checkpoint file for `params` (a SampleParams; module docstring)."""
+    from ..model.memory import state_arrays
+
+    return sum(a.nbytes for a in state_arrays(params)) + CKPT_ENTRIES * NPZ_ENTRY_BYTES
+
+
+def avalanche_bytes(params: Any) -> int:
+    """Upper estimate of one task's avalanche list file (0 when the job keeps none; module docstring)."""
+    if not params.avalanches:
+        return 0
+    from ..model.memory import avalanche_bound
+
+    return NPY_HEADER + AVALANCHE_DTYPE.itemsize * avalanche_bound(int(params.N), params.gamma_max)
+
+
 def read_avalanches(output: str | Path, key: Sequence[Any]) -> np.ndarray:
     """The avalanche list of a done task (AVALANCHE_DTYPE records); FileNotFoundError if absent."""
     return np.load(avalanche_path(output, key), allow_pickle=False)
@@ -185,5 +216,5 @@ def read_avalanches(output: str | Path, key: Sequence[Any]) -> np.ndarray:
 __all__ = [
     "lock_output", "ckpt_dir", "avalanche_dir", "checkpoint_path", "avalanche_path", "save_checkpoint",
     "load_checkpoint", "remove_checkpoint", "remove_stale_temporaries", "checkpoint_keys", "save_avalanches",
-    "read_avalanches",
+    "read_avalanches", "checkpoint_bytes", "avalanche_bytes",
 ]
