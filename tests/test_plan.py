@@ -119,7 +119,7 @@ def test_memory_peak_rss_within_15_percent(tmp_path):
         cwd=REPO,
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=1200,  # a hang guard only: a cold kernel cache on a loaded 2-core machine took > 300 s
         env=ENV,
     )
     assert out.returncode == 0, out.stderr
