@@ -13,13 +13,17 @@ $HPCEPM_INJECT is a JSON list of rules; each rule has
     call    "pwrite", "write" or "fsync"
     path    a regex searched in the path of the call's file descriptor (/proc/self/fd/N)
     do      "ENOSPC", "EIO" (raise that OSError), "short" (write half the bytes, at least one), "stop"
-            (make the call, then create the file `marker` and SIGSTOP this process)
+            (make the call, then create the file `marker`, holding this process's pid, and SIGSTOP this
+            process: a test signals, reads or inspects it at that named point and sends SIGCONT; fsync
+            too, so that a stop at an atomic_write's fsync finds its temporary complete, not yet renamed)
     span    [lo, hi] (pwrite only): only calls whose byte range overlaps [lo, hi)
     skip    matching calls let through untouched before the rule acts (default 0)
     times   how many times the rule acts (default: every matching call after `skip`)
     rank    act only in the process of this MPI rank (OMPI_COMM_WORLD_RANK, PMI_RANK; 0 without mpirun)
     wait    a path: before acting, wait until it exists (at most 120 s), so that one rank's fault can be
             made to follow another rank's event without depending on timing
+    until   a path: once it exists the rule no longer acts (nor counts calls), so that a test that has
+            seen what it waited for lets the rest of the run through
 
 The first rule that matches a call decides it. $HPCEPM_INJECT_LOG, when set, is a file each act appends
 one line to: `rank call do path offset nbytes`. $HPCEPM_INJECT_SET, a JSON object {"module.NAME": value},
@@ -51,7 +55,8 @@ def _rank() -> int:
 
 class Rule:
     def __init__(self, spec: dict):
-        unknown = set(spec) - {"call", "path", "do", "span", "skip", "times", "rank", "wait", "marker"}
+        unknown = set(spec) - {"call", "path", "do", "span", "skip", "times", "rank", "wait", "marker",
+                               "until"}
         if unknown or spec["call"] not in _real or spec["do"] not in (*_ERRNO, "short", "stop"):
             raise ValueError(f"bad injection rule {spec}")
         self.call, self.do = spec["call"], spec["do"]
@@ -59,10 +64,13 @@ class Rule:
         self.span = spec.get("span")
         self.skip, self.times = int(spec.get("skip", 0)), spec.get("times")
         self.rank, self.wait, self.marker = spec.get("rank"), spec.get("wait"), spec.get("marker")
+        self.until = spec.get("until")
         self.seen = self.acted = 0
 
     def wants(self, call: str, path: str, offset: int | None, nbytes: int) -> bool:
         if call != self.call or self.rank not in (None, _rank()) or not self.path.search(path):
+            return False
+        if self.until is not None and os.path.exists(self.until):
             return False
         if self.span is not None and not (offset < self.span[1] and offset + nbytes > self.span[0]):
             return False
@@ -115,11 +123,18 @@ def _act(rule: Rule, write, *args):
         data = memoryview(args[1]).cast("B")
         return write(args[0], data[: max(1, len(data) // 2)], *args[2:])
     done = write(*args)
-    if rule.marker:
-        with open(rule.marker, "w") as f:
-            f.write(str(os.getpid()))
-    os.kill(os.getpid(), signal.SIGSTOP)
+    _stop(rule)
     return done
+
+
+def _stop(rule: Rule) -> None:
+    """Write the marker (this pid; temporary and rename, so a reader never sees it empty), then SIGSTOP."""
+    if rule.marker:
+        tmp = f"{rule.marker}.{os.getpid()}"
+        with open(tmp, "w") as f:
+            f.write(str(os.getpid()))
+        os.replace(tmp, rule.marker)
+    os.kill(os.getpid(), signal.SIGSTOP)
 
 
 def pwrite(fd, data, offset):
@@ -141,6 +156,10 @@ def fsync(fd):
     if rule.do in _ERRNO:
         n = _ERRNO[rule.do]
         raise OSError(n, os.strerror(n))
+    if rule.do == "stop":
+        done = _real["fsync"](fd)
+        _stop(rule)
+        return done
     raise ValueError(f"fsync cannot {rule.do}")
 
 

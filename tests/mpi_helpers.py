@@ -6,6 +6,7 @@ process group, so "kill the whole mpirun" means every process of the session.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -48,13 +49,33 @@ def env(**extra: str) -> dict[str, str]:
     return e
 
 
-def campaign_cmd(n: int | None, *args: str) -> list[str]:
+def campaign_cmd(n: int | None, *args: str, inject: bool = False) -> list[str]:
     """hpcepm-campaign ARGS under `mpirun -n n` (no core binding: FFT threads must float), or as one
-    plain process when n is None."""
-    py = [sys.executable, "-m", "hpcepm.cli.campaign", *args]
+    plain process when n is None; with inject, through tests/fault_inject.py (see inject_env)."""
+    py = [sys.executable, "-m", *(["fault_inject"] if inject else []), "hpcepm.cli.campaign", *args]
     if n is None:
         return py
     return ["mpirun", "-n", str(n), "--bind-to", "none", *py]
+
+
+def inject_env(rules: list[dict] | None = None, consts: dict | None = None, **extra: str) -> dict[str, str]:
+    """env() for a campaign run through tests/fault_inject.py: its rules ($HPCEPM_INJECT), its module
+    constants ($HPCEPM_INJECT_SET), tests/ on PYTHONPATH so that `-m fault_inject` is found."""
+    e = env(**extra)
+    if rules:
+        e["HPCEPM_INJECT"] = json.dumps(rules)
+    if consts:
+        e["HPCEPM_INJECT_SET"] = json.dumps(consts)
+    e["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parent), e["PYTHONPATH"]])
+    return e
+
+
+def start_injected(n: int | None, *args: str, log: Path, rules: list[dict] | None = None,
+                   consts: dict | None = None, **extra: str) -> subprocess.Popen:
+    """start_campaign through tests/fault_inject.py with these rules and constants."""
+    with open(log, "w") as fh:
+        return subprocess.Popen(campaign_cmd(n, *args, inject=True), env=inject_env(rules, consts, **extra),
+                                stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, cwd=REPO)
 
 
 def run_campaign(n: int | None, *args: str, timeout: float = 120,

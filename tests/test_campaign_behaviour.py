@@ -119,11 +119,49 @@ def analyze_live(path: Path, out: Path) -> dict:
 @pytest.fixture(scope="module")
 def chain_ref(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("chain_ref")
-    ok(mh.run_campaign(None, str(write_job(d, output="ref.h5", **CHAIN))))
+    ok(mh.run_campaign(None, str(write_job(d, output="ref.h5", **CHAIN)), timeout=600))  # a cold compile
     return d / "ref.h5"
 
 
 # ---- signals, checkpoints, kill -9: one chain of interruptions ----------------------------------------
+
+
+def stop_rule(call: str, path: str, marker: Path, **kw) -> dict:
+    """A tests/fault_inject.py rule: after the matching call the process writes its pid into `marker` and
+    stops itself (SIGSTOP), at that named point however fast or loaded the machine is."""
+    return {"call": call, "path": path, "do": "stop", "marker": str(marker), **kw}
+
+
+def wait_stopped(marker: Path, proc, what: str) -> int:
+    """The pid of the process that stopped itself at `marker`'s point (a hang guard only: it gets there)."""
+    wait_until(marker.exists, proc, what, timeout=300)
+    return int(marker.read_text())
+
+
+def wait_log(log: Path, text: str, proc) -> None:
+    """Wait until `text` is in the run's log (mpirun forwards a rank's lines asynchronously)."""
+    wait_until(lambda: text in log.read_text(), proc, repr(text), timeout=120)
+
+
+def tmp_checkpoint_gamma(ckpt: Path) -> float:
+    """gamma ('reached') of the one checkpoint temporary in `ckpt`, complete (its fsync has been made)."""
+    (tmp,) = ckpt.glob(".*.tmp")
+    with np.load(tmp) as z:
+        return float(z["reached"])
+
+
+def stop_past(marker: Path, until: Path, ckpt: Path, proc, past: str) -> int:
+    """With stop_rule("fsync", ckpt temporaries, marker, until=...) the task stops at each periodic
+    checkpoint's fsync: let it go on until that checkpoint's gamma, as the log prints it (%.6g), is past
+    `past`; then create `until` (the rule lets the rest of the run through) and return the pid, still
+    stopped there. So a stop signalled now checkpoints the task further on than `past`, by construction."""
+    while True:
+        pid = wait_stopped(marker, proc, "a periodic checkpoint")
+        if float(f"{tmp_checkpoint_gamma(ckpt):.6g}") > float(past):
+            until.touch()
+            return pid
+        marker.unlink()
+        os.kill(pid, signal.SIGCONT)
 
 
 @pytest.mark.mpi
@@ -137,22 +175,30 @@ def test_every_interruption_resumes_to_the_uninterrupted_result(tmp_path, chain_
           checkpoint, the run is paused (SIGSTOP) and --status and hpcepm-analyze read the file it holds
           open; then kill -9 of every process: the done row is complete and right.
        5. mpirun -n 2 completes it: the killed task continues from its periodic checkpoint; every row is
-          bitwise equal to the uninterrupted run's; no checkpoint is left."""
+          bitwise equal to the uninterrupted run's; no checkpoint is left.
+    Each moment is made, not waited for (tests/fault_inject.py): the task's process stops itself at a
+    named point (1: right after its first row write, the attempts count; 2, 3: at a periodic
+    checkpoint further on than the last stop; 4: at the other task's second periodic checkpoint, the first
+    one on disk), the signal is sent to the stopped run and only then is the process continued."""
     job = write_job(tmp_path, output="out.h5", **CHAIN)
     out, ckpt = tmp_path / "out.h5", tmp_path / "out.h5.ckpt"
     stop_re = re.compile(r"stopped (\S+) at gamma=(\S+), checkpoint saved")
     resumed = "from its checkpoint at gamma="
+    ckpt_tmp = r"/out\.h5\.ckpt/\..*\.tmp$"
 
     # 1. SIGTERM to the ranks
-    log1 = tmp_path / "run1.log"
-    proc = mh.start_campaign(2, str(job), log=log1)
-    wait_until(lambda: (column(out, "tasks/attempts") >= 1).any(), proc, "a task running")
+    log1, m1 = tmp_path / "run1.log", tmp_path / "stopped1"
+    proc = mh.start_injected(2, str(job), log=log1, rules=[stop_rule("pwrite", r"/out\.h5$", m1, rank=1,
+                                                                     times=1)])
+    worker = wait_stopped(m1, proc, "the worker's first row write")
+    assert (column(out, "tasks/attempts") >= 1).sum() == 1
     lines = status_of(out)
     assert lines[2].split() == ["2", "160", "2", "0", "0", "2", "0", "0", "0"], lines
-    time.sleep(0.3)
     t0 = time.monotonic()
     for pid in mh.rank_pids(proc):
         os.kill(pid, signal.SIGTERM)
+    wait_log(log1, "SIGTERM received: no new tasks", proc)  # the master has sent its "interrupt" too
+    os.kill(worker, signal.SIGCONT)
     rc, log = finish(proc, log1)
     assert rc == EXIT_INTERRUPTED and time.monotonic() - t0 < 30, log
     assert "interrupted (SIGTERM)" in log and "rerun the same command" in log
@@ -160,42 +206,45 @@ def test_every_interruption_resumes_to_the_uninterrupted_result(tmp_path, chain_
     assert column(out, "tasks/status").tolist() == [3, 0] and len(list(ckpt.glob("*.npz"))) == 1, log
 
     # 2. SIGINT to a single process
-    log2 = tmp_path / "run2.log"
-    proc = mh.start_campaign(None, str(job), log=log2)
-    wait_until(lambda: resumed in log2.read_text(), proc, "the task resumed")
-    proc.send_signal(signal.SIGSTOP)  # paused while the file is read: the task must not finish meanwhile
-    try:
-        lines = status_of(out)  # the serial writer holds the file open (and its HDF5 lock)
-        assert lines[2].split() == ["2", "160", "2", "0", "0", "1", "1", "0", "1"], lines
-        assert analyze_live(out, tmp_path / "live0")["tasks"] == {"total": 2, "done": 0}
-    finally:
-        proc.send_signal(signal.SIGCONT)
-    time.sleep(0.3)
+    log2, m2, u2 = tmp_path / "run2.log", tmp_path / "stopped2", tmp_path / "go2"
+    proc = mh.start_injected(None, str(job), "--checkpoint-every", "0.2", log=log2,
+                             rules=[stop_rule("fsync", ckpt_tmp, m2, until=str(u2))])
+    pid = stop_past(m2, u2, ckpt, proc, g1)
+    assert resumed + g1 in log2.read_text()
+    lines = status_of(out)  # the serial writer holds the file open (and its HDF5 lock)
+    assert lines[2].split() == ["2", "160", "2", "0", "0", "1", "1", "0", "1"], lines
+    assert analyze_live(out, tmp_path / "live0")["tasks"] == {"total": 2, "done": 0}
     proc.send_signal(signal.SIGINT)
+    os.kill(pid, signal.SIGCONT)
     rc, log = finish(proc, log2)
     assert rc == EXIT_INTERRUPTED and "interrupted (SIGINT)" in log, log
     (key2, g2), = stop_re.findall(log)
     assert key2 == key1 and float(g2) > float(g1)  # it went on from its checkpoint
 
     # 3. SIGUSR1 to mpirun, rank 0 writing every row
-    log3 = tmp_path / "run3.log"
-    proc = mh.start_campaign(2, str(job), log=log3, HPCEPM_SERIAL_WRITER="1")
-    wait_until(lambda: resumed in log3.read_text(), proc, "the task resumed")
-    time.sleep(0.3)
+    log3, m3, u3 = tmp_path / "run3.log", tmp_path / "stopped3", tmp_path / "go3"
+    proc = mh.start_injected(2, str(job), "--checkpoint-every", "0.2", log=log3, HPCEPM_SERIAL_WRITER="1",
+                             rules=[stop_rule("fsync", ckpt_tmp, m3, rank=1, until=str(u3))])
+    pid = stop_past(m3, u3, ckpt, proc, g2)
     proc.send_signal(signal.SIGUSR1)
+    wait_log(log3, "SIGUSR1 received: no new tasks", proc)
+    os.kill(pid, signal.SIGCONT)
     rc, log = finish(proc, log3)
     assert rc == EXIT_INTERRUPTED and "interrupted (SIGUSR1)" in log and "rank 0 writes every row" in log, log
+    assert resumed + g2 in log
     (key3, g3), = stop_re.findall(log)
     assert key3 == key1 and float(g3) > float(g2)
     assert column(out, "tasks/status").tolist() == [3, 0]
 
     # 4. a live file read while the run is paused, then kill -9 of the whole mpirun
-    log4 = tmp_path / "run4.log"
-    proc = mh.start_campaign(2, str(job), "--checkpoint-every", "0.3", log=log4)
-    periodic = re.compile(r"periodic checkpoint of (\S+) at gamma=(\S+)")
-    wait_until(lambda: (column(out, "tasks/status") == 1).sum() == 1
-               and any(k != key1 for k, _ in periodic.findall(log4.read_text())), proc,
-               "one row done and a periodic checkpoint of the other task")
+    (other,) = [t.key_str for t in load_job(job).tasks() if t.key_str != key1]
+    log4, m4 = tmp_path / "run4.log", tmp_path / "stopped4"
+    at_second = stop_rule("fsync", rf"/out\.h5\.ckpt/\.{re.escape(other)}\.npz\..*\.tmp$", m4, rank=1,
+                          skip=1, times=1)  # the first periodic checkpoint of `other` is on disk
+    proc = mh.start_injected(2, str(job), "--checkpoint-every", "0.3", log=log4, rules=[at_second])
+    wait_stopped(m4, proc, "the second periodic checkpoint of the other task")
+    wait_log(log4, f"periodic checkpoint of {other} at gamma=", proc)
+    assert (column(out, "tasks/status") == 1).sum() == 1  # the worker ran key1 to the end before `other`
     mh.kill_all(proc, signal.SIGSTOP)
     try:
         lines = status_of(out)
@@ -207,14 +256,15 @@ def test_every_interruption_resumes_to_the_uninterrupted_result(tmp_path, chain_
     finally:
         mh.kill_all(proc, signal.SIGKILL)
         mh.wait_gone(proc)
+    periodic = re.compile(r"periodic checkpoint of (\S+) at gamma=(\S+)")
     key4, g4 = periodic.findall(log4.read_text())[-1]
-    assert key4 != key1
+    assert key4 == other
     done = [k for k, row in read_rows(out).items() if row["tasks/status"] == 1]
     assert len(done) == 1
     assert_rows_equal(out, chain_ref, done)  # the row done before the kill is complete and right
 
     # 5. the rerun completes it
-    log = ok(mh.run_campaign(2, str(job), timeout=180))
+    log = ok(mh.run_campaign(2, str(job), timeout=300))
     assert f"resuming {key4} {resumed}{g4}" in log, log
     assert "(1 resumed from checkpoints)" in log
     assert_rows_equal(chain_ref, out)
@@ -319,9 +369,9 @@ def test_kill9_during_extension_leaves_the_old_file(tmp_path):
 
 # ---- progress, scheduling, warnings --------------------------------------------------------------------
 
-# ~0.4 s of CPU per task: longer than the spread of the workers' start-up, so both hold 3 tasks
-# before either finishes one.
-WINDOW_JOB = {"name": "win", "seed": 9, "gamma_max": 3.0, "dgamma": 0.05, "threads": 1, "extra": "",
+# Six equal tasks. Their size no longer matters for the windows (the workers are held at their first
+# task until both hold theirs); ~0.15 s of CPU each keeps the run short.
+WINDOW_JOB = {"name": "win", "seed": 9, "gamma_max": 1.0, "dgamma": 0.05, "threads": 1, "extra": "",
               "L": "[128]", "R": "[0.5]", "samples": 6}
 
 
@@ -330,11 +380,28 @@ def test_progress_lines_task_windows_and_master_cpu(tmp_path):
     """mpirun -n 3 (2 workers), 6 equal tasks, --log-every 0.2, stderr not a terminal: periodic
     'progress: k/6 done' lines tagged [rank 0/3] with a final 6/6 (100%); each worker holds 3 tasks from
     the start, so the first three tasks (largest first, ties in job order) run on one rank and the next
-    three on the other; the master uses well under 1 % of a core."""
+    three on the other; the master uses well under 1 % of a core.
+    Independent of the workers' start-up spread and of the load: each worker stops itself
+    (tests/fault_inject.py) right after its first row write, so neither can report a task before both
+    hold their window, and they are continued only once the master has logged two progress lines."""
     job = write_job(tmp_path, output="out.h5", **WINDOW_JOB)
-    log = ok(mh.run_campaign(3, str(job), "--log-every", "0.2", timeout=180))
-    prog = re.findall(r"\[rank 0/3\] INFO progress: (\d+)/6 done \((\d+)%\), (\S+) samples/s, ETA (\S+) \| "
-                      r"L=128:(\d+)/6", log)
+    markers = {r: tmp_path / f"stopped{r}" for r in (1, 2)}
+    rules = [stop_rule("pwrite", r"/out\.h5$", m, rank=r, times=1) for r, m in markers.items()]
+    log_path = tmp_path / "run.log"
+    line_re = (r"\[rank 0/3\] INFO progress: (\d+)/6 done \((\d+)%\), (\S+) samples/s, ETA (\S+) \| "
+               r"L=128:(\d+)/6")
+    proc = mh.start_injected(3, str(job), "--log-every", "0.2", log=log_path, rules=rules)
+    try:
+        pids = [wait_stopped(m, proc, f"worker {r}'s first row write") for r, m in markers.items()]
+        wait_until(lambda: len(re.findall(line_re, log_path.read_text())) >= 2, proc, "two progress lines")
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+        rc = mh.wait_gone(proc, timeout=300)
+    finally:
+        mh.kill_all(proc, signal.SIGKILL)
+    log = log_path.read_text()
+    assert rc == 0, log
+    prog = re.findall(line_re, log)
     assert len(prog) >= 3, log
     done = [int(p[0]) for p in prog]
     assert done == sorted(done) and done[-1] == 6 and prog[-1][1] == "100" and prog[-1][3] == "0:00"
