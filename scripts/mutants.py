@@ -22,6 +22,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 T = "tests/test_stops.py"
+CB = "tests/test_campaign_behaviour.py"
 AVAL = ("        if result.avalanches is not None:\n"
         "            save_avalanches(self.path, key, result.avalanches)\n")
 STATUS_DONE = '        self._put(STATUS.path, row, DONE, f"status of {key_str(key)}")\n'
@@ -221,6 +222,27 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
         "{start: 0.35, stop: 0.45, step: 0.02}, samples: 40, stop: gamma_max}",
         "{start: 0.35, stop: 0.45, step: 0.02}, samples: 100, stop: gamma_max}",
         ["tests/test_job.py::test_shipped_job_contents"],
+    ),
+    (
+        "resume ignores its checkpoint",
+        "hpcepm/campaign/runner.py",
+        "    state = st.load_checkpoint(output, task.key, model_hash)\n",
+        "    state = None\n",
+        [f"{CB}::test_every_interruption_resumes_to_the_uninterrupted_result"],
+    ),
+    (
+        "periodic checkpoints ignore a stop",
+        "hpcepm/campaign/runner.py",
+        "        if should_stop():\n            return False\n        st.save_checkpoint(",
+        "        st.save_checkpoint(",
+        [f"{CB}::test_every_interruption_resumes_to_the_uninterrupted_result"],
+    ),
+    (
+        "a worker's window of two tasks",
+        "hpcepm/campaign/scheduler.py",
+        "WINDOW = 3  # tasks a worker holds at least",
+        "WINDOW = 2  # tasks a worker holds at least",
+        [f"{CB}::test_progress_lines_task_windows_and_master_cpu"],
     ),
 ]
 

@@ -70,12 +70,30 @@ def inject_env(rules: list[dict] | None = None, consts: dict | None = None, **ex
     return e
 
 
+# Runs of start_injected: a rank that stopped itself at a named point stays stopped for ever when the
+# test fails before continuing it, so tests/conftest.py kills whatever is left of them after each test.
+INJECTED: list[subprocess.Popen] = []
+
+
 def start_injected(n: int | None, *args: str, log: Path, rules: list[dict] | None = None,
                    consts: dict | None = None, **extra: str) -> subprocess.Popen:
     """start_campaign through tests/fault_inject.py with these rules and constants."""
     with open(log, "w") as fh:
-        return subprocess.Popen(campaign_cmd(n, *args, inject=True), env=inject_env(rules, consts, **extra),
+        proc = subprocess.Popen(campaign_cmd(n, *args, inject=True), env=inject_env(rules, consts, **extra),
                                 stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, cwd=REPO)
+    INJECTED.append(proc)
+    return proc
+
+
+def kill_injected() -> None:
+    """SIGKILL every process left of the runs of start_injected (stopped ones too), and forget them."""
+    while INJECTED:
+        proc = INJECTED.pop()
+        kill_all(proc, signal.SIGKILL)
+        try:
+            wait_gone(proc, timeout=30)
+        except subprocess.TimeoutExpired:
+            pass
 
 
 def run_campaign(n: int | None, *args: str, timeout: float = 120,
