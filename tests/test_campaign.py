@@ -105,6 +105,15 @@ def medium_ref(tmp_path_factory) -> Path:
     return d / "ref.h5"
 
 
+@pytest.fixture(scope="module")
+def long_ref(tmp_path_factory) -> Path:
+    """LONG run by one plain process: the reference of both signal tests (a job of fewer samples has the
+    same first rows: a task's seed depends on the job's seed and the task's key only)."""
+    d = tmp_path_factory.mktemp("long_ref")
+    ok(mh.run_campaign(None, str(write(d, LONG.format(output="ref.h5"))), timeout=600))
+    return d / "ref.h5"
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("n, extra", [(1, {}), (2, {}), (3, {}), (3, {"HPCEPM_SERIAL_WRITER": "1"})],
                          ids=["n1", "n2", "n3", "n3-rank0-writer"])
@@ -292,51 +301,57 @@ def test_kill9_of_whole_mpirun_then_resume(tmp_path, medium_ref):
     assert_rows_equal(medium_ref, out)
 
 
-def _wait_started(out: Path, proc, attempt: int, timeout: float = 60) -> None:
-    """Wait until every task of `out` not done yet has started its `attempt`-th run."""
+def _stopped_workers(markers: list[Path], proc, log: Path, timeout: float = 300) -> list[int]:
+    """Wait until every worker has stopped itself at its first row write (tests/fault_inject.py, the
+    markers hold their pids); a hang guard only: they get there however loaded the machine is."""
     t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        assert proc.poll() is None, "the run ended before it was signalled"
-        if out.exists():
-            try:
-                with h5py.File(out, "r", locking=False) as f:
-                    todo = f["tasks/status"][:] != st.DONE
-                    if (f["tasks/attempts"][:][todo] >= attempt).all():
-                        return
-            except (OSError, KeyError):
-                pass
-        time.sleep(0.05)
-    raise AssertionError("tasks did not start")
+    while not all(m.exists() for m in markers):
+        assert proc.poll() is None, f"the run ended before it was signalled:\n{log.read_text()}"
+        assert time.monotonic() - t0 < timeout, "tasks did not start"
+        time.sleep(0.02)
+    return [int(m.read_text()) for m in markers]
 
 
 @pytest.mark.mpi
 @pytest.mark.slow
-def test_signals_checkpoint_and_resume(tmp_path):
+def test_signals_checkpoint_and_resume(tmp_path, long_ref):
     """SIGTERM to the ranks (what srun does) and SIGUSR1 to mpirun (forwarded) mid-task: exit 3 soon,
     checkpoints on disk, status 3; each rerun resumes from them; the end result equals an uninterrupted
-    run; the master does not spin; a second campaign on the same output is refused meanwhile."""
-    ref_dir = tmp_path / "ref"
-    ok(mh.run_campaign(None, str(write(ref_dir, LONG.format(output="ref.h5")))))
+    run; the master does not spin; a second campaign on the same output is refused meanwhile.
+    Mid-task by construction: each of the two workers, given one task each (scheduler.WINDOW set to 1
+    in the ranks, else the first one ready would hold both), stops itself (tests/fault_inject.py) right
+    after its first row write (its task's attempts); the run is signalled and only then continued."""
     job = write(tmp_path, LONG.format(output="out.h5"))
     out = tmp_path / "out.h5"
     ckpt = tmp_path / "out.h5.ckpt"
     for attempt, how in ((1, "ranks"), (2, "mpirun")):
-        proc = mh.start_campaign(3, str(job), log=tmp_path / f"run{attempt}.log")
-        _wait_started(out, proc, attempt)
+        log_path = tmp_path / f"run{attempt}.log"
+        markers = [tmp_path / f"stopped{attempt}-{r}" for r in (1, 2)]
+        rules = [{"call": "pwrite", "path": r"/out\.h5$", "rank": r, "times": 1, "do": "stop",
+                  "marker": str(m)} for r, m in zip((1, 2), markers, strict=True)]
+        proc = mh.start_injected(3, str(job), log=log_path, rules=rules,
+                                 consts={"hpcepm.campaign.scheduler.WINDOW": 1})
+        workers = _stopped_workers(markers, proc, log_path)
+        t = st.read_table(out)
+        assert (t["tasks/attempts"] == attempt).all() and (t["tasks/status"] != st.DONE).all()
         if attempt == 1:  # a second campaign on the same output is refused while this one runs
             r = mh.run_campaign(None, str(job))
             assert r.returncode == 2 and "in use by another campaign" in r.stderr, r.stderr
-        else:
-            time.sleep(0.3)
         t0 = time.monotonic()
         if how == "ranks":
             for pid in mh.rank_pids(proc):
                 os.kill(pid, signal.SIGTERM)
         else:
             proc.send_signal(signal.SIGUSR1)
+        t1 = time.monotonic()  # the master has sent its "interrupt" once it logs the signal
+        while "received: no new tasks" not in log_path.read_text():
+            assert proc.poll() is None and time.monotonic() - t1 < 120, log_path.read_text()
+            time.sleep(0.02)
+        for pid in workers:
+            os.kill(pid, signal.SIGCONT)
         rc = mh.wait_gone(proc)
         took = time.monotonic() - t0
-        log = (tmp_path / f"run{attempt}.log").read_text()
+        log = log_path.read_text()
         assert rc == EXIT_INTERRUPTED, log
         assert took < 15, log
         assert "checkpoint saved" in log and "rerun the same command" in log
@@ -353,7 +368,7 @@ def test_signals_checkpoint_and_resume(tmp_path):
     m = re.search(r"\((\d+) resumed from checkpoints\)", log)
     assert m and int(m.group(1)) == len(saved), log
     assert log.count("from its checkpoint at gamma=") == len(saved)
-    assert_rows_equal(ref_dir / "ref.h5", out)
+    assert_rows_equal(long_ref, out)
     assert not ckpt.exists()
     t = st.read_table(out)
     assert (t["tasks/attempts"] >= 2).any() and (t["tasks/status"] == st.DONE).all()
@@ -364,13 +379,11 @@ def test_signals_checkpoint_and_resume(tmp_path):
 
 @pytest.mark.mpi
 @pytest.mark.slow
-def test_periodic_checkpoint_survives_kill9_of_whole_run(tmp_path):
+def test_periodic_checkpoint_survives_kill9_of_whole_run(tmp_path, long_ref):
     """--checkpoint-every S saves a running task's state every S s (its row stays pending): after a kill -9
     of every process the rerun continues the task from that state, and the row equals an uninterrupted
-    run's bit for bit."""
+    run's bit for bit (LONG's first row: the same task)."""
     text = LONG.replace("samples: 2", "samples: 1")
-    ref_dir = tmp_path / "ref"
-    ok(mh.run_campaign(None, str(write(ref_dir, text.format(output="ref.h5")))))
     job = write(tmp_path, text.format(output="out.h5"))
     out, ckpt = tmp_path / "out.h5", tmp_path / "out.h5.ckpt"
     proc = mh.start_campaign(2, str(job), "--checkpoint-every", "0.3", log=tmp_path / "run1.log")
@@ -384,7 +397,8 @@ def test_periodic_checkpoint_survives_kill9_of_whole_run(tmp_path):
     assert (st.read_table(out)["tasks/status"] == st.PENDING).all()
     log = ok(mh.run_campaign(2, str(job)))
     assert "(1 resumed from checkpoints)" in log and "from its checkpoint at gamma=" in log, log
-    assert_rows_equal(ref_dir / "ref.h5", out)
+    assert len(rows_by_key(out)) == 1
+    assert_rows_equal(out, long_ref)  # its one row equals the reference's row of the same key
     assert not ckpt.exists()
 
 

@@ -220,40 +220,36 @@ def test_full_during_avalanche_lists(tmp_path):
 # ------------------------------------------------------------------------------------------ checkpoints
 
 
-def _wait_running(out: Path, proc, key: str, timeout: float = 60) -> None:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        assert proc.poll() is None, "the run ended before the fault"
-        try:
-            with h5py.File(out, "r", locking=False) as f:
-                row = fh.keys(out).index(key)
-                if f["tasks/attempts"][row] >= 1 and f["tasks/status"][row] == 0:
-                    return
-        except (OSError, KeyError, ValueError):
-            pass
-        time.sleep(0.05)
-    raise AssertionError(f"{key} did not start")
-
-
 @needs_mount
 @needs_mpirun
 @pytest.mark.parametrize("how", ["SIGTERM-ranks-n2", "SIGUSR1-serial"])
 def test_full_during_checkpoint_on_signal(tmp_path, big_ref, how):
     """Disk full, then a stop signal mid-task: the checkpoint cannot be written: exit 4 (not 3) within
-    30 s naming the checkpoint, no temporary left, done rows intact; the rerun equals the reference."""
+    30 s naming the checkpoint, no temporary left, done rows intact; the rerun equals the reference.
+    Mid-task by construction: the task's process stops itself (tests/fault_inject.py) right after its
+    first row write (the largest task, D2_L256_R0.3_s0, runs first), is signalled, then continued."""
     n = 2 if how.endswith("n2") else None
+    marker = tmp_path / "stopped"
     with fh.tmpfs(tmp_path / "m", "4m") as m:
         j = job(tmp_path, m / "big.h5", BIG, **{"{samples}": "2"})
         out = precreate(j)
         filler = fh.fill(m)
-        proc = mh.start_campaign(n, str(j), "--skip-space-check", "--checkpoint-every", "0",
-                                 log=tmp_path / "run.log")
-        _wait_running(out, proc, "D2_L256_R0.3_s0")
-        time.sleep(0.3)
+        rule = {"call": "pwrite", "path": r"/big\.h5$", "times": 1, "do": "stop", "marker": str(marker),
+                "rank": 1 if n else 0}
+        proc = mh.start_injected(n, str(j), "--skip-space-check", "--checkpoint-every", "0",
+                                 log=tmp_path / "run.log", rules=[rule])
+        t0 = time.monotonic()  # a hang guard only: the process gets there
+        while not marker.exists():
+            assert proc.poll() is None and time.monotonic() - t0 < 300, (tmp_path / "run.log").read_text()
+            time.sleep(0.02)
+        with h5py.File(out, "r", locking=False) as f:
+            row = fh.keys(out).index("D2_L256_R0.3_s0")
+            assert f["tasks/attempts"][row] == 1 and f["tasks/status"][row] == 0
         t0 = time.monotonic()
         targets = mh.rank_pids(proc) if n else [proc.pid]
         for pid in targets:
             os.kill(pid, signal.SIGTERM if how.startswith("SIGTERM") else signal.SIGUSR1)
+        os.kill(int(marker.read_text()), signal.SIGCONT)
         rc = mh.wait_gone(proc, timeout=60)
         took, log = time.monotonic() - t0, (tmp_path / "run.log").read_text()
         assert rc == EXIT_STORAGE and took < LIMIT_S, log
