@@ -3,7 +3,7 @@ worker rank, SIGTERM to the ranks and SIGUSR1 to mpirun, each followed by a resu
 interruption the rows done equal an uninterrupted run's, and the final file is bitwise identical to it.
 
     python tests/test_soak.py --count 50 [--seed S] [--keep DIR]     # by hand: the README's figure
-    pytest tests/test_soak.py -m slow                                # CI: HPCEPM_SOAK_COUNT (default 8)
+    pytest tests/test_soak.py -m slow                                # CI: HPCEPM_SOAK_COUNT (default 4)
 
 Each block of four interruptions uses the four kinds in a random order, each at a random moment after
 the start (some before the stop handlers are installed: then the signal kills, like kill -9).
@@ -12,6 +12,10 @@ and smaller ones), and the latest moment is capped from the reference run's time
 interruptions add up to at most 70% of it, so the interrupted runs, each as fast as the reference at
 best and each paying its own start-up, cannot finish the job before the last interruption, on a machine
 of any speed (the cap is at most 6 s, at least 0.5 s).
+
+CI runs one block (4): every kind once, at random moments, on a job half the size of two blocks' (the
+job and so the soak's time grow with the count; on the shared 2-core AMD EPYC machine, load ~10:
+1366 s for 8, 466 s for 4); the long soak is the by-hand run above.
 """
 
 from __future__ import annotations
@@ -152,7 +156,7 @@ def soak(d: Path, count: int, seed: int = 1, log=print) -> dict:
 @pytest.mark.mpi
 @pytest.mark.skipif(not mh.have_mpirun(), reason="mpirun not installed")
 def test_soak(tmp_path):
-    count = int(os.environ.get("HPCEPM_SOAK_COUNT", "8"))
+    count = int(os.environ.get("HPCEPM_SOAK_COUNT", str(len(KINDS))))  # one block
     figures = soak(tmp_path, count)
     assert figures["interruptions"] == count, figures
     assert figures["max_stop_s"] is None or figures["max_stop_s"] < 30, figures
