@@ -244,6 +244,13 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
         "WINDOW = 2  # tasks a worker holds at least",
         [f"{CB}::test_progress_lines_task_windows_and_master_cpu"],
     ),
+    (
+        "a resume forgets the plastic sum",
+        "hpcepm/model/engine.py",
+        '            self._dsum = float(np.asarray(state["dsum"]))\n',
+        "            self._dsum = 0.0\n",
+        ["tests/test_soak.py::test_soak"],
+    ),
 ]
 
 

@@ -5,8 +5,11 @@ interruption the rows done equal an uninterrupted run's, and the final file is b
     python tests/test_soak.py --count 50 [--seed S] [--keep DIR]     # by hand: the README's figure
     pytest tests/test_soak.py -m slow                                # CI: HPCEPM_SOAK_COUNT (default 4)
 
-Each block of four interruptions uses the four kinds in a random order, each at a random moment after
-the start (some before the stop handlers are installed: then the signal kills, like kill -9).
+Each block of four interruptions uses the four kinds in a random order, each at a random moment: the
+block's first one after the process start (often before the stop handlers are installed: then the
+signal kills, like kill -9), the others after this run's first task has started (its attempt is in the
+file), so that a slow start-up (a loaded machine: seconds of imports) does not turn every interruption
+into a start-up kill that never lands mid-task.
 The job grows with the count (ten L = 256 tasks per interruption, with periodic checkpoints every 0.5 s,
 and smaller ones), and the latest moment is capped from the reference run's time: the moments of all
 interruptions add up to at most 70% of it, so the interrupted runs, each as fast as the reference at
@@ -33,6 +36,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import fault_helpers as fh  # noqa: E402
+import h5py  # noqa: E402
 import mpi_helpers as mh  # noqa: E402
 import pytest  # noqa: E402
 
@@ -87,6 +91,15 @@ def interrupt(proc: subprocess.Popen, kind: str) -> str:
     return kind
 
 
+def attempts_sum(out: Path) -> int:
+    """Sum of the file's attempts column, read while a run writes it (0 before the file exists)."""
+    try:
+        with h5py.File(out, "r", locking=False) as f:
+            return int(f["tasks/attempts"][:].sum())
+    except (OSError, KeyError):
+        return 0
+
+
 def soak(d: Path, count: int, seed: int = 1, log=print) -> dict:
     """Run the soak in folder `d`; returns its figures. AssertionError on any lost or differing row."""
     random.seed(seed)
@@ -114,6 +127,12 @@ def soak(d: Path, count: int, seed: int = 1, log=print) -> dict:
         n = random.choice((2, 3))
         proc = mh.start_campaign(n, str(job), "--checkpoint-every", CHECKPOINT_EVERY, log=d / f"run{i}.log")
         moment = random.uniform(0.2, latest)
+        early = i % len(KINDS) == 0  # counted from the process start, else from its first task's start
+        if not early:
+            a0, t_wait = attempts_sum(out), time.monotonic()
+            while attempts_sum(out) <= a0 and proc.poll() is None:
+                assert time.monotonic() - t_wait < 900, f"run {i}: no task started"
+                time.sleep(0.02)
         t_start = time.monotonic()
         while time.monotonic() - t_start < moment and proc.poll() is None:
             time.sleep(0.02)
@@ -135,7 +154,8 @@ def soak(d: Path, count: int, seed: int = 1, log=print) -> dict:
         codes[rc] += 1
         if out.exists():
             fh.assert_done_rows_intact(out, d / "ref" / "ref.h5")
-        log(f"interruption {i + 1}/{count}: {kind} after {moment:.2f} s (n={n}), exit {rc}, "
+        log(f"interruption {i + 1}/{count}: {kind} {moment:.2f} s after the "
+            f"{'start' if early else 'first task'} (n={n}), exit {rc}, "
             f"{fh.done_count(out)} rows done")
     finals = 0
     while not done:
