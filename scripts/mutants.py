@@ -228,7 +228,8 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
         "hpcepm/campaign/runner.py",
         "    state = st.load_checkpoint(output, task.key, model_hash)\n",
         "    state = None\n",
-        [f"{CB}::test_every_interruption_resumes_to_the_uninterrupted_result"],
+        [f"{CB}::test_every_interruption_resumes_to_the_uninterrupted_result",
+         "tests/test_campaign.py::test_signals_checkpoint_and_resume"],
     ),
     (
         "periodic checkpoints ignore a stop",
@@ -250,6 +251,13 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
         '            self._dsum = float(np.asarray(state["dsum"]))\n',
         "            self._dsum = 0.0\n",
         ["tests/test_soak.py::test_soak"],
+    ),
+    (
+        "a task's storage fault goes unreported",
+        "hpcepm/campaign/runner.py",
+        "    rep.fault = exc\n",
+        "    rep.fault = None\n",
+        ["tests/test_faults.py::test_full_during_checkpoint_on_signal"],
     ),
 ]
 
