@@ -48,9 +48,10 @@ import numba
 import numpy as np
 
 from hpcepm.model.kernel import make_kernel
+from hpcepm.model.records import wire
 from hpcepm.model.reference import ReferenceSimulation
 from hpcepm.model.sample import Result, SampleParams
-from hpcepm.model.sparse import sparse_apply_scan
+from hpcepm.model.sparse import SparseContext, sparse_apply_scan
 
 FULL_2D = (64, 128, 256, 512)
 FULL_3D = (16, 32, 48)
@@ -253,13 +254,13 @@ INLOOP_REPS = 64
 
 
 @numba.njit(cache=True)
-def _sparse_in_loop(reps, s, kern, layout, n0, n1, n2, c0, c1, c2, dk, rmin, par, nch, chrows, counts, tu,
-                    sites, d, k, th, offset, unstable):
-    """`reps` sparse steps from numba code, as the engine's _sparse_steps makes them."""
+def _sparse_in_loop(reps, s, ctx_w, sites, d, k, th, offset, unstable):
+    """`reps` sparse steps from numba code, as the engine's _sparse_steps makes them (ctx_w: records.wire
+    of the propagator's SparseContext)."""
+    ctx = SparseContext(*ctx_w)
     nu = 0
     for _ in range(reps):
-        nu += sparse_apply_scan(s, kern, layout, n0, n1, n2, c0, c1, c2, dk, rmin, par, nch, chrows, counts,
-                                tu, sites, d, k, th, offset, unstable, True)
+        nu += sparse_apply_scan(s, ctx, sites, d, k, th, offset, unstable, True)
     return nu
 
 
@@ -283,8 +284,8 @@ def bench_micro(dim: int, L: int, threads: int, rng: np.random.Generator) -> dic
     d1 = np.array([1e-12])
     t_sp = best_time(lambda: prop.apply_sparse(s, site1, d1, 1))
     t_sp_pycall = best_time(lambda: prop.apply_sparse(s, site1, d1, 1, th, 0.0, unstable))
-    sargs = prop.sparse_args()
-    t_sp_scan = best_time(lambda: _sparse_in_loop(INLOOP_REPS, s, *sargs, site1, d1, 1, th, 0.0,
+    ctx_w = wire(prop.sparse_context())
+    t_sp_scan = best_time(lambda: _sparse_in_loop(INLOOP_REPS, s, ctx_w, site1, d1, 1, th, 0.0,
                                                   unstable)) / INLOOP_REPS
 
     k = max(prop.k_star + 1, 2)

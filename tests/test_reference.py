@@ -85,7 +85,8 @@ def test_eta_order_increasing_flat_index_and_increment_formula():
     want = sigma + d[0] * _roll_kernel(g, 10) + d[1] * _roll_kernel(g, 40)
     np.testing.assert_allclose(sim.sigma, want, rtol=0, atol=1e-14)
     r = sim.result()
-    assert r.counters == {"triggers": 0, "steps": 1, "events": 2, "fft_steps": 1, "sparse_steps": 0}
+    assert r.counters == {"triggers": 0, "steps": 1, "events": 2, "fft_steps": 1, "sparse_steps": 0,
+                          "sparse_events": 0}
     # The relaxation of the unstable start is no AQS step: recorded apart, not in the maxima or the list.
     assert r.dsig_initial == pytest.approx(d.sum() / L**2, abs=1e-15) and r.dn_initial == 1 / L
     assert math.isnan(r.dsig_max) and math.isnan(r.dn_max) and r.avalanches.size == 0

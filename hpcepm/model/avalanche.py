@@ -9,10 +9,14 @@ recompiles this loop with them.
 
 from __future__ import annotations
 
-import numba
+from typing import NamedTuple
 
-from .observables import count_yields
-from .sparse import sparse_apply_scan
+import numba
+import numpy as np
+
+from .observables import YieldArrays, count_yields_in
+from .records import as_tuple
+from .sparse import SparseContext, sparse_apply_scan
 from .streams import NEW_THRESHOLD_MEAN, NEW_THRESHOLD_STD
 
 
@@ -32,34 +36,74 @@ def avalanche_increments(s, th, offset, sites, k, eta, pos, d):
     return tot
 
 
+class Draws(NamedTuple):
+    """The draw blocks _sparse_steps reads (engine: streams.DrawBuffer.buf of each stream): eta the
+    Exp(1) block, z the standard-normal block of the new thresholds, read only when random_th."""
+
+    eta: np.ndarray
+    z: np.ndarray
+    random_th: bool
+
+
+class SparseSteps(NamedTuple):
+    """What _sparse_steps reports (records.py: it returns as_tuple of this; read SparseSteps._make(r)):
+    why it stopped (`status`, the codes below), where the avalanche stands (k sites of the next step in
+    sites[:k], the draw positions eta_pos and z_pos, the running max line count nmax, its steps so far and
+    dsum, the sum of its increments so far), and what the steps of this call did: events (site yields),
+    distinct (sites new to the avalanche) and sparse_steps (every step of this call is a sparse one, so
+    its events are all sparse events)."""
+
+    status: int
+    k: int
+    eta_pos: int
+    z_pos: int
+    nmax: int
+    steps: int
+    events: int
+    distinct: int
+    sparse_steps: int
+    dsum: float
+
+
 # Status codes of _sparse_steps: why it handed the avalanche back to Python.
 _DONE, _NEEDS_FFT, _NEEDS_DRAWS, _SLOW_THRESHOLD, _STEP_LIMIT = 0, 1, 2, 3, 4
 
 
 @numba.njit(cache=True)
-def _sparse_steps(s, th, gamma, sites, d, k, trigger_first, eta, eta_pos, zbuf, z_pos, random_th,
-                  counts, line_counts, dim, L, nmax, mark, aval_id, track,
-                  kern, layout, n0, n1, n2, c0, c1, c2, dk, rmin, par, nch, chrows, ccounts, tu, kstar,
-                  steps, limit, dsum):
+def _sparse_steps(s, th, gamma, sites, d, ctx_w, draws_w, yields_w, aval_id, k, trigger_first, eta_pos, z_pos,
+                  nmax, steps, dsum, kstar, limit):
     """The avalanche's steps done without leaving numba, from a step not begun yet (sites[:k] yield in it):
     exactly the operations of Simulation._python_step, in the same order. Stops when the avalanche is over
     (_DONE) or when the next step needs the caller: an FFT step (k > kstar), a draw block refill, a new
-    threshold <= 0 (the skip rule), or the step limit. Returns
-    (status, k, eta_pos, z_pos, nmax, steps, events, distinct, sparse_steps, dsum)."""
+    threshold <= 0 (the skip rule), or the step limit. ctx_w, draws_w, yields_w: records.wire() of the
+    propagator's SparseContext, the Draws and the recorder's YieldArrays. Returns as_tuple(SparseSteps)."""
+    ctx = SparseContext(*ctx_w)
+    draws = Draws(*draws_w)
+    yields = YieldArrays(*yields_w)
+    eta, zbuf, random_th = draws.eta, draws.z, draws.random_th
     events = 0
     distinct = 0
     nsp = 0
+    status = _DONE
     while True:
         if steps >= limit:
-            return _STEP_LIMIT, k, eta_pos, z_pos, nmax, steps, events, distinct, nsp, dsum
+            status = _STEP_LIMIT
+            break
         if k > kstar:
-            return _NEEDS_FFT, k, eta_pos, z_pos, nmax, steps, events, distinct, nsp, dsum
+            status = _NEEDS_FFT
+            break
         if eta_pos + k > eta.size or (random_th and z_pos + k > zbuf.size):
-            return _NEEDS_DRAWS, k, eta_pos, z_pos, nmax, steps, events, distinct, nsp, dsum
+            status = _NEEDS_DRAWS
+            break
         if random_th:
+            slow = False
             for m in range(k):
                 if not NEW_THRESHOLD_MEAN + NEW_THRESHOLD_STD * zbuf[z_pos + m] > 0.0:
-                    return _SLOW_THRESHOLD, k, eta_pos, z_pos, nmax, steps, events, distinct, nsp, dsum
+                    slow = True
+                    break
+            if slow:
+                status = _SLOW_THRESHOLD
+                break
         if trigger_first:
             x = eta[eta_pos]
             d[0] = x
@@ -71,14 +115,15 @@ def _sparse_steps(s, th, gamma, sites, d, k, trigger_first, eta, eta_pos, zbuf, 
             for m in range(k):
                 th[sites[m]] = NEW_THRESHOLD_MEAN + NEW_THRESHOLD_STD * zbuf[z_pos + m]
             z_pos += k
-        nmax, new = count_yields(sites, k, counts, line_counts, dim, L, nmax, mark, aval_id, track)
+        nmax, new = count_yields_in(sites, k, yields, nmax, aval_id)
         distinct += new
-        nu = sparse_apply_scan(s, kern, layout, n0, n1, n2, c0, c1, c2, dk, rmin, par, nch, chrows, ccounts,
-                               tu, sites, d, k, th, gamma, sites, True)
+        nu = sparse_apply_scan(s, ctx, sites, d, k, th, gamma, sites, True)
         dsum += x
         events += k
         steps += 1
         nsp += 1
         if nu == 0:
-            return _DONE, k, eta_pos, z_pos, nmax, steps, events, distinct, nsp, dsum
+            break
         k = nu
+    return as_tuple(SparseSteps(status=status, k=k, eta_pos=eta_pos, z_pos=z_pos, nmax=nmax, steps=steps,
+                                events=events, distinct=distinct, sparse_steps=nsp, dsum=dsum))

@@ -37,7 +37,16 @@ a bit, so it is not part of the saved state's parameters.
 Speed: the sparse steps of an avalanche run inside one numba function (avalanche._sparse_steps); FFT
 steps, draw refills and the threshold skip rule go through the Python step (_python_step), which does
 the same operations in the same order (a test checks the two give the same bits). The draw blocks are
-streams.DrawBuffer, the saved state's checks savedstate.py.
+streams.DrawBuffer, the saved state's checks savedstate.py. The arrays cross into numba as records
+(records.py: the propagator's SparseContext, the recorder's YieldArrays, the Draws), its report comes
+back as an avalanche.SparseSteps.
+
+Counters (Result.counters, sample.COUNTERS): the engine counts its own operations, on both step paths:
+
+    steps = fft_steps + sparse_steps,   events = sparse_events + (events of the FFT steps)
+
+sparse_events is -1 (unknown) for good in a run resumed from a state saved before it was counted
+(STATE_VERSION < 3): its events before the save are not known.
 """
 
 from __future__ import annotations
@@ -49,10 +58,11 @@ from collections.abc import Callable
 import numpy as np
 
 from . import stops, variants
-from .avalanche import _DONE, _sparse_steps, avalanche_increments
+from .avalanche import _DONE, Draws, SparseSteps, _sparse_steps, avalanche_increments
 from .memory import draw_block
 from .observables import Recorder, field_mean, invariant_line_means
 from .propagator import Propagator
+from .records import wire
 from .sample import COUNTERS, Result, SampleParams
 from .savedstate import block_state as _block_state
 from .savedstate import exact as _exact
@@ -63,7 +73,10 @@ from .streams import bitgen_get as _bitgen_get
 from .streams import bitgen_set as _bitgen_set
 from .workers import use_threads
 
-STATE_VERSION = 2  # 2: precision; params without threads; draw blocks of any size. Reads 1 as well.
+# 2: precision; params without threads; draw blocks of any size. 3: the sparse_events counter (an older
+# state resumes with it -1, unknown: observables.Recorder.set_state). Reads 1 and 2 as well.
+STATE_VERSION = 3
+READS_STATE_VERSIONS = (1, 2, 3)
 POLL_S = 0.2  # should_stop is polled at most this often
 
 
@@ -131,7 +144,8 @@ class Simulation:
         self._d = np.zeros(min(N, max(self.prop.k_star, 64)))  # increments; grown for larger steps
         self._rmin_ok = False  # prop.rmin describes the current state (set by every completed scan)
         self._limit = params.step_limit
-        self._sparse_args = self.prop.sparse_args()
+        self._ctx_w = wire(self.prop.sparse_context())  # records.py: what _sparse_steps is handed
+        self._draws_w: tuple = ()
         self.fast = True  # False: every step in _python_step (tests check both give the same bits)
         self.fft_s = 0.0  # wall time in FFT steps since this object was made (benchmarks; not saved)
 
@@ -141,7 +155,7 @@ class Simulation:
         th = self.th
         same = not self._random_th and th.size > 0 and bool(np.all(th == th[0]))
         self.prop.uniform_threshold = float(th[0]) if same else 0.0
-        self._sparse_args = self.prop.sparse_args()
+        self._ctx_w = wire(self.prop.sparse_context())
 
     @property
     def gamma(self) -> float:
@@ -187,8 +201,22 @@ class Simulation:
             nu = self.prop.apply_fft(s, sites, d, k, th, gamma, sites)
             self.fft_s += time.perf_counter() - t0
             return nu, x
-        self.rec.counters["sparse_steps"] += 1
+        self._count_sparse(1, k)
         return self.prop.apply_sparse(s, sites, d, k, th, gamma, sites), x
+
+    def _count_sparse(self, steps: int, events: int) -> None:
+        """Add sparse steps and their events to the counters (sparse_events stays -1 once unknown)."""
+        cnt = self.rec.counters
+        cnt["sparse_steps"] += steps
+        if cnt["sparse_events"] >= 0:
+            cnt["sparse_events"] += events
+
+    def _draws_wire(self) -> tuple:
+        """records.wire of the current draw blocks (a refill may have replaced a block's array)."""
+        w, eta, z = self._draws_w, self._eta.buf, self._z.buf
+        if not w or w[0] is not eta or w[1] is not z:
+            w = self._draws_w = wire(Draws(eta=eta, z=z, random_th=bool(self._random_th)))
+        return w
 
     def _avalanche(self, trigger: int | None, k: int) -> None:
         """The trigger site (if any), then every unstable site at once until all are stable.
@@ -207,18 +235,18 @@ class Simulation:
         steps = events = 0
         self._distinct = 0
         dsum = 0.0
-        sp = self._sparse_args
         while True:
             if self.fast:
-                status, k, eta.pos, z.pos, rec.nmax, steps, ev, di, nsp, dsum = _sparse_steps(
-                    self.s, self.th, gamma, self._sites, self._d, k, first, eta.buf, eta.pos, z.buf, z.pos,
-                    self._random_th, rec.counts, rec.line_counts, self.params.dim, self.params.L, rec.nmax,
-                    rec.mark, rec.aval_id, rec.track, *sp, self.prop.k_star, steps, self._limit, dsum)
-                events += ev
-                self._distinct += di
-                cnt["sparse_steps"] += nsp
-                first = first and ev == 0
-                if status == _DONE:
+                r = SparseSteps._make(_sparse_steps(
+                    self.s, self.th, gamma, self._sites, self._d, self._ctx_w, self._draws_wire(),
+                    rec.yields_wire, rec.aval_id, k, first, eta.pos, z.pos, rec.nmax, steps, dsum,
+                    self.prop.k_star, self._limit))
+                k, eta.pos, z.pos, rec.nmax, steps, dsum = r.k, r.eta_pos, r.z_pos, r.nmax, r.steps, r.dsum
+                events += r.events
+                self._distinct += r.distinct
+                self._count_sparse(r.sparse_steps, r.events)
+                first = first and r.events == 0
+                if r.status == _DONE:
                     break
             if steps >= self._limit:
                 raise RuntimeError(
@@ -381,8 +409,9 @@ class Simulation:
             saved = bytes(np.asarray(state["params_json"], dtype=np.uint8))
         except KeyError as e:
             raise ValueError(f"state lacks entry {e.args[0]!r}: not an engine state") from None
-        if version not in (1, STATE_VERSION):
-            raise ValueError(f"state_version {version} is not supported (expected {STATE_VERSION} or 1)")
+        if version not in READS_STATE_VERSIONS:
+            raise ValueError(f"state_version {version} is not supported (expected one of "
+                             f"{', '.join(map(str, READS_STATE_VERSIONS))})")
         if _model_params(saved) != _model_params(bytes(_params_bytes(params))):
             raise ValueError(f"state was saved for other parameters: {saved.decode()} != "
                              f"{bytes(_params_bytes(params)).decode()}")

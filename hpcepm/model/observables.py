@@ -50,11 +50,27 @@ Invariants at the end (sample.Result):
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
+from .records import wire
 from .sample import AVALANCHE_DTYPE, COUNTERS, SampleParams
+
+
+class YieldArrays(NamedTuple):
+    """The recorder's arrays that count_yields updates, as one record read by field name in numba
+    (Recorder.yield_arrays()): counts (int32, N) per-site events, line_counts (int64, D L) first yields per
+    line, mark (int64, N, or 1 when not track) the avalanche each site last yielded in, on a dim-D lattice
+    of side L."""
+
+    counts: np.ndarray
+    line_counts: np.ndarray
+    mark: np.ndarray
+    dim: int
+    L: int
+    track: bool
 
 
 @numba.njit(cache=True)
@@ -93,6 +109,13 @@ def count_yields(sites, k, counts, line_counts, dim, L, nmax, mark, aval_id, tra
     return nmax, new
 
 
+@numba.njit(cache=True)
+def count_yields_in(sites, k, rec, nmax, aval_id):
+    """count_yields on the arrays of the YieldArrays record rec (what numba callers use)."""
+    return count_yields(sites, k, rec.counts, rec.line_counts, rec.dim, rec.L, nmax, rec.mark, aval_id,
+                        rec.track)
+
+
 def field_mean(s: np.ndarray) -> float:
     """mean(s), accumulated in float64 whatever the field's precision."""
     return float(s.mean(dtype=np.float64))
@@ -115,6 +138,9 @@ class Recorder:
                 "gamma_at_dn_max", "dn_initial", "dsig_initial")
     # Saved by this version on; a state saved before lacks them (and had no relaxation apart): 0.
     _SCALAR_DEFAULTS = {"dn_initial": 0.0, "dsig_initial": 0.0}
+    # Counters appended to sample.COUNTERS later: an older state saved fewer; these then read as this
+    # value (-1: unknown, the operations before the save were not counted; the engine keeps it -1).
+    _COUNTER_DEFAULTS = {"sparse_events": -1}
 
     def __init__(self, params: SampleParams) -> None:
         self.params = params
@@ -138,6 +164,7 @@ class Recorder:
         self.dn_max = self.gamma_at_dn_max = math.nan
         self.dn_initial = self.dsig_initial = 0.0
         self.counters = dict.fromkeys(COUNTERS, 0)
+        self.yields_wire = wire(self.yield_arrays())  # records.py: what numba's count_yields_in is handed
 
     @property
     def n(self) -> float:
@@ -169,6 +196,11 @@ class Recorder:
         """Start an avalanche; returns nmax before it."""
         self.aval_id += 1
         return self.nmax
+
+    def yield_arrays(self) -> YieldArrays:
+        """The arrays count_yields updates, as its record (the arrays themselves: updates land here)."""
+        return YieldArrays(counts=self.counts, line_counts=self.line_counts, mark=self.mark,
+                           dim=int(self.dim), L=int(self.L), track=bool(self.track))
 
     def yields(self, sites: np.ndarray, k: int) -> int:
         """Count one step's yields (O(k)); returns how many sites are new to the current avalanche."""
@@ -227,4 +259,10 @@ class Recorder:
             setattr(self, a, int(v) if a in ("nmax", "kgrid", "ksnap", "aval_id") else float(v))
         av = np.asarray(state["rec_avalanches"])
         self.avalanches = [tuple(r.item()) for r in av]
-        self.counters = {c: int(v) for c, v in zip(COUNTERS, np.asarray(state["rec_counters"]), strict=True)}
+        saved = np.asarray(state["rec_counters"]).tolist()
+        missing = COUNTERS[len(saved):]
+        if len(saved) > len(COUNTERS) or any(c not in self._COUNTER_DEFAULTS for c in missing):
+            raise ValueError(f"state entry rec_counters has {len(saved)} values, expected {len(COUNTERS)}")
+        self.counters = {c: int(v) for c, v in zip(COUNTERS, saved, strict=False)}  # checked above
+        self.counters.update({c: self._COUNTER_DEFAULTS[c] for c in missing})
+        self.yields_wire = wire(self.yield_arrays())

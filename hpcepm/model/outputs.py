@@ -79,7 +79,7 @@ class Output:
         if self.source == "attr":
             return getattr(result, self.name)
         if self.source == "counter":
-            return result.counters[self.name]
+            return result.counters[self.name] if self.required else result.counters.get(self.name, self.fill)
         return result.extra.get(self.name, self.fill)
 
 
@@ -95,7 +95,16 @@ _COUNTER_TEXT = {
     "events": "plastic events (site yields)",
     "fft_steps": "propagator applications by FFT convolution",
     "sparse_steps": "propagator applications by sparse shifted-kernel sums",
+    "sparse_events": "plastic events of the sparse steps (-1: unknown, a run resumed from an older state)",
 }
+# Counters declared after files were first written (not required: such a file lacks the column and its
+# readers see the fill, -1; reopening it adds the column).
+_LATER_COUNTERS = frozenset({"sparse_events"})
+
+
+def _counter(name: str) -> Output:
+    return Output(name, "i8", "scalar", "tasks", "1", _COUNTER_TEXT[name], -1, source="counter",
+                  required=name not in _LATER_COUNTERS, read_as="f8")
 
 # The engine's own results (attributes of Result). Order: the file's column order.
 BUILTIN: tuple[Output, ...] = (
@@ -128,7 +137,7 @@ BUILTIN: tuple[Output, ...] = (
     _builtin("wall_s", "f8", "scalar", "tasks", "s", "wall-clock time of the task's engine run", run=True),
     _builtin("cpu_s", "f8", "scalar", "tasks", "s", "CPU time of the task's engine run (all threads)",
              run=True),
-    *(_builtin(c, "i8", "scalar", "tasks", "1", _COUNTER_TEXT[c], source="counter") for c in COUNTERS),
+    *(_counter(c) for c in COUNTERS),
     _builtin("residual_mean_stress", "f8", "scalar", "tasks", "1",
              "|mean(sigma) - (mean(sigma_0) + gamma - sum(d)/N)| at the end"),
     _builtin("residual_line_means", "f8", "scalar", "tasks", "1",

@@ -46,8 +46,9 @@ from . import sparse
 from .fftpath import SPLIT_MIN_N, FFTPlan
 from .kernel import Kernel, build_kernel, check_shape, make_kernel
 from .memory import LAYOUT_PLANES, LAYOUT_ROWS, LAYOUT_ROWS2, choose_layout
+from .records import wire
 from .sample import PRECISIONS
-from .sparse import sparse_apply_scan
+from .sparse import SparseContext, sparse_apply_scan_wire
 from .workers import use_threads
 
 # Cost-model constants (a, b, c) in seconds per precision, measured by `measure_constants` on the 2-core
@@ -197,20 +198,32 @@ class Propagator:
         self._nch = -(-units // self._chrows)
         self._counts = np.zeros(self._nch, dtype=np.int64)
         self._dummy_f = np.zeros(1, dtype=self.dtype)
-        # > 0: every threshold equals this value (1 in every variant but random_thresholds): the adds do not
-        # read th.
-        # Set by the engine, which knows its thresholds never change; results are the same bits.
-        self.uniform_threshold = 0.0
         self._dummy_i = np.zeros(1, dtype=np.int64)
+        self._uniform = 0.0
+        self._ctx_w: tuple = ()  # records.wire(sparse_context()), rebuilt when a field of it changes
 
-    def sparse_args(self) -> tuple:
-        """(kern, layout, n0, n1, n2, c0, c1, c2, dk, rmin, par, nch, chrows, counts, tu): the first arguments
-        of sparse.sparse_apply_scan from numba code (chrows: rows, or x-planes for the plane table, per
-        parallel chunk); the scratch c0, c1, c2, dk holds k_star sites (that code must send larger steps
-        to apply_scan). Call workers.use_threads(threads) first when par."""
+    @property
+    def uniform_threshold(self) -> float:
+        """> 0: every threshold equals this value (1 in every variant but random_thresholds): the adds do
+        not read th. Set by the engine, which knows its thresholds never change; the same bits either way."""
+        return self._uniform
+
+    @uniform_threshold.setter
+    def uniform_threshold(self, value: float) -> None:
+        self._uniform = float(value)
+        self._ctx_w = ()
+
+    def sparse_context(self) -> SparseContext:
+        """The propagator's part of a sparse step from numba code: sparse.sparse_apply_scan(s, ctx, sites, d,
+        k, th, offset, unstable, do_scan) with ctx = this record (its scratch c0, c1, c2, dk holds k_star
+        sites: that code must send larger steps to apply_scan). A new record per call (it reflects
+        uniform_threshold now); call workers.use_threads(threads) first when ctx.par."""
         c = self._coords
-        return (self._kern, self.layout, *self._dims, c[0], c[1], c[2], self._dk, self.rmin, self.parallel,
-                self._nch, self._chrows, self._counts, self.uniform_threshold)
+        n0, n1, n2 = self._dims
+        return SparseContext(kern=self._kern, layout=int(self.layout), n0=int(n0), n1=int(n1), n2=int(n2),
+                             c0=c[0], c1=c[1], c2=c[2], dk=self._dk, rmin=self.rmin, par=bool(self.parallel),
+                             nch=int(self._nch), chrows=int(self._chrows), counts=self._counts,
+                             tu=float(self.uniform_threshold))
 
     def uses_fft(self, k: int) -> bool:
         return k > self.k_star
@@ -250,12 +263,14 @@ class Propagator:
         if k > self._coords.shape[1]:  # only when a caller forces large sparse steps: grow once
             self._coords = np.empty((3, min(self.N, 2 * k)), dtype=np.int64)
             self._dk = np.empty(self._coords.shape[1], dtype=self.dtype)
+            self._ctx_w = ()
         if self.parallel:
             use_threads(self.threads)
-        args = self.sparse_args()
         if not do_scan:
             th, unstable = self._dummy_f, self._dummy_i
-        return sparse_apply_scan(s, *args, sites, d, k, th, offset, unstable, do_scan)
+        if not self._ctx_w:
+            self._ctx_w = wire(self.sparse_context())
+        return sparse_apply_scan_wire(s, self._ctx_w, sites, d, k, th, offset, unstable, do_scan)
 
     def apply_fft(self, s, sites, d, k, th=None, offset=0.0, unstable=None) -> int:
         do_scan = th is not None

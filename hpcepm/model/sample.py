@@ -161,7 +161,7 @@ def _finite(x: Any) -> bool:
 
 
 AVALANCHE_DTYPE = np.dtype([("gamma", "f8"), ("events", "i8"), ("sites", "i8"), ("dsig", "f8"), ("dn", "f8")])
-COUNTERS = ("triggers", "steps", "events", "fft_steps", "sparse_steps")
+COUNTERS = ("triggers", "steps", "events", "fft_steps", "sparse_steps", "sparse_events")
 
 
 @dataclass
@@ -175,7 +175,8 @@ class Result:
     n: max over all lines (2D rows/columns; 3D x-, y-, z-planes) of the fraction of sites yielded
     at least once since the end of the preparation (in AQS steps; 0 before the first trigger).
     counters: triggers, steps (avalanche steps, the trigger's own included), events (site yields),
-    fft_steps, sparse_steps.
+    fft_steps, sparse_steps, sparse_events (the events of the sparse steps: events = sparse_events + the
+    events of the FFT steps; -1 = unknown, a run resumed from a state saved before the counter existed).
     residual_mean_stress: |mean(sigma) - (mean(sigma_0) + gamma - sum(d)/N)| at the end.
     residual_line_means: max drift of the row/column (2D), x-/y-plane (3D) mean differences.
     snapshot_counts: (S, L, ..., L) int32 per-site plastic-event counts at `snapshot_gamma`, if asked;

@@ -32,6 +32,8 @@ that of the serial loop for every thread count.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba
 import numpy as np
 from llvmlite import ir
@@ -39,6 +41,39 @@ from numba import prange, types
 from numba.extending import intrinsic
 
 from .memory import LAYOUT_PLANES, LAYOUT_ROWS2
+
+
+class SparseContext(NamedTuple):
+    """What sparse_apply_scan needs of the propagator besides the step itself (Propagator.sparse_context()).
+    A record, read by field name in numba: a caller cannot hand the fields over in another order (a field
+    of the wrong name or type does not compile).
+
+    kern      the kernel in `layout`'s form (module docstring), of the field's type
+    layout    LAYOUT_ROWS, LAYOUT_ROWS2 or LAYOUT_PLANES
+    n0, n1, n2  the lattice (1, L, L) in 2D, (L, L, L) in 3D
+    c0, c1, c2, dk  scratch of the step's coordinates and increments (int64, the field's type): at least
+              k entries, so a numba caller must send larger steps to Propagator.apply_scan
+    rmin      row minima of the margin (float64), one per block of the scan
+    par       run the rows (x-planes for LAYOUT_PLANES) on numba threads, in nch chunks of chrows
+    counts    per-chunk unstable counts (int64, nch entries)
+    tu        > 0: every threshold is tu (th is then not read by the adds); 0: read th
+    """
+
+    kern: np.ndarray
+    layout: int
+    n0: int
+    n1: int
+    n2: int
+    c0: np.ndarray
+    c1: np.ndarray
+    c2: np.ndarray
+    dk: np.ndarray
+    rmin: np.ndarray
+    par: bool
+    nch: int
+    chrows: int
+    counts: np.ndarray
+    tu: float
 
 
 @numba.njit(cache=True, nogil=True)
@@ -243,27 +278,33 @@ def _rows_par(s, g, doubled, n0, n1, n2, c0, c1, c2, dk, k, th, tu, offset, unst
 
 
 @numba.njit(cache=True)
-def sparse_apply_scan(s, kern, layout, n0, n1, n2, c0, c1, c2, dk, rmin, par, nch, chrows, counts, tu,
-                      sites, d, k, th, offset, unstable, do_scan):
+def sparse_apply_scan(s, ctx, sites, d, k, th, offset, unstable, do_scan):
     """s += sum_m d[m] G(. - sites[m]) for m < k (k >= 1), with the fused scan when do_scan; returns nu.
-    The first 16 arguments are Propagator.sparse_args(); c0, c1, c2, dk hold >= k entries; tu > 0 means
-    every threshold is tu (th is then not read by the adds). `sites` may be `unstable`: every site is
-    read before the scan writes."""
+    ctx: the propagator's SparseContext (its c0, c1, c2, dk hold >= k entries). `sites` may be `unstable`:
+    every site is read before the scan writes."""
+    n0, n1, n2, c0, c1, c2, dk = ctx.n0, ctx.n1, ctx.n2, ctx.c0, ctx.c1, ctx.c2, ctx.dk
+    tu, rmin = ctx.tu, ctx.rmin
     coordinates(sites, d, k, n1, n2, c0, c1, c2, dk)
-    if layout == LAYOUT_PLANES:
-        if par:
-            return _planes_par(s, kern, n0, n1, n2, c0, c1, c2, dk, k, th, tu, offset, unstable, rmin,
-                               do_scan, nch, chrows, counts)
-        nu = _planes(s, kern, n0, n1, n2, 0, n0, c0, c1, c2, dk, k, th, tu, offset, unstable, 0, rmin,
+    if ctx.layout == LAYOUT_PLANES:
+        if ctx.par:
+            return _planes_par(s, ctx.kern, n0, n1, n2, c0, c1, c2, dk, k, th, tu, offset, unstable, rmin,
+                               do_scan, ctx.nch, ctx.chrows, ctx.counts)
+        nu = _planes(s, ctx.kern, n0, n1, n2, 0, n0, c0, c1, c2, dk, k, th, tu, offset, unstable, 0, rmin,
                      do_scan)
         return nu if do_scan else 0
-    doubled = layout == LAYOUT_ROWS2
-    if par:
-        return _rows_par(s, kern, doubled, n0, n1, n2, c0, c1, c2, dk, k, th, tu, offset, unstable, rmin,
-                         do_scan, nch, chrows, counts)
-    nu = _rows(s, kern, doubled, n0, n1, n2, 0, n0 * n1, c0, c1, c2, dk, k, th, tu, offset, unstable, 0, rmin,
-               do_scan)
+    doubled = ctx.layout == LAYOUT_ROWS2
+    if ctx.par:
+        return _rows_par(s, ctx.kern, doubled, n0, n1, n2, c0, c1, c2, dk, k, th, tu, offset, unstable, rmin,
+                         do_scan, ctx.nch, ctx.chrows, ctx.counts)
+    nu = _rows(s, ctx.kern, doubled, n0, n1, n2, 0, n0 * n1, c0, c1, c2, dk, k, th, tu, offset, unstable, 0,
+               rmin, do_scan)
     return nu if do_scan else 0
+
+
+@numba.njit(cache=True)
+def sparse_apply_scan_wire(s, ctx_w, sites, d, k, th, offset, unstable, do_scan):
+    """sparse_apply_scan for Python callers: ctx_w = records.wire(SparseContext) (records.py)."""
+    return sparse_apply_scan(s, SparseContext(*ctx_w), sites, d, k, th, offset, unstable, do_scan)
 
 
 # ---- scans without an add ---------------------------------------------------------------------------

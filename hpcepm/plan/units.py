@@ -41,7 +41,8 @@ from collections.abc import Callable, Sequence
 import numba
 import numpy as np
 
-from ..model.propagator import sparse_apply_scan
+from ..model.records import wire
+from ..model.sparse import SparseContext, sparse_apply_scan
 from ..model.workers import use_threads
 
 UNIT_NAMES = ("trigger", "sparse1", "site", "fft")
@@ -64,17 +65,17 @@ POOL = 64  # site sets cycled through: the steps' kernel rows come from all over
 # table), as in a run, instead of staying in the cache as they would for one fixed site
 
 
-@numba.njit(cache=False)
-def _sparse_loop(reps, s, args, pool, k, d, th, unstable):
-    """reps sparse steps of k sites with the fused scan, inside numba as the engine runs them. `args` is
-    Propagator.sparse_args() itself, spliced into the call, so the timer cannot drift from the kernel's
-    argument order (a changed interface fails to compile here instead of being timed another way).
-    Not cached on disk: numba 0.6x reloads a cached function that splices a tuple of arrays into another
-    module's jitted call into a segmentation fault (seen here: the compiling process runs, every later
-    one crashes), so each calibration compiles it once, in about a second."""
+@numba.njit(cache=True)
+def _sparse_loop(reps, s, ctx_w, pool, k, d, th, unstable):
+    """reps sparse steps of k sites with the fused scan, inside numba as the engine runs them. ctx_w is
+    records.wire(Propagator.sparse_context()), rebuilt into the record the engine's kernel reads by field
+    name, so the timer cannot drift from the kernel's arguments (another record does not compile here).
+    Cached on disk (numba 0.68): reloaded from the cache it needs numba's thread pool started first, which
+    Bench.sparse does (a test runs the cached reload in fresh processes)."""
+    ctx = SparseContext(*ctx_w)
     nu = 0
     for r in range(reps):
-        nu += sparse_apply_scan(s, *args, pool[r % pool.shape[0]], d, k, th, 0.0, unstable, True)
+        nu += sparse_apply_scan(s, ctx, pool[r % pool.shape[0]], d, k, th, 0.0, unstable, True)
     return nu
 
 
@@ -104,11 +105,13 @@ class Bench:
         self.prop.next_trigger(self.s, self.th, 0.0)
 
     def sparse(self, k: int, reps: int = 1) -> int:
-        """reps sparse steps of k sites of the pool (8 at most: the scratch of sparse_args holds k_star),
+        """reps sparse steps of k sites of the pool (8 at most: the scratch of sparse_context holds k_star),
         the r-th on pool set r mod POOL; returns the scan's count of unstable sites summed over them."""
-        if self.prop.parallel:
-            use_threads(self.prop.threads)
-        return int(_sparse_loop(reps, self.s, self.prop.sparse_args(), self.pool, k, self.d, self.th,
+        # Always, even for one thread: it starts numba's thread pool, which _sparse_loop reloaded from the
+        # disk cache needs before its first call (it links the parallel row loops; reloaded into a process
+        # whose pool was not started yet it crashed, a segmentation fault: tests/test_records.py)
+        use_threads(self.prop.threads)
+        return int(_sparse_loop(reps, self.s, wire(self.prop.sparse_context()), self.pool, k, self.d, self.th,
                                 self.unstable))
 
     def fft(self) -> None:
