@@ -399,29 +399,24 @@ ensembles:
     assert abs(pred / meas - 1) < 0.35, (pred, meas)
 
 
-def test_sparse_event_probe_counts_the_events_of_sparse_steps():
-    """All-sparse run (switch = N): the probe counts every event (but those of the few steps that refill a
-    draw block, done in Python); default switch: between S and E; the probe changes no result."""
-    from hpcepm.plan.calibrate import SparseEventProbe, profile_run
+def test_profile_run_reads_the_engines_sparse_events():
+    """profile_run's records carry the engine's counters, sparse_events among them (the events of the
+    sparse steps, counted by the engine: tests/test_records.py): cumulative over the strains, at least
+    the sparse steps and at most the events less those of the FFT steps, and those of a plain run of the
+    same sample."""
+    from hpcepm.plan.calibrate import CALIBRATION_SEED, profile_run
+    from hpcepm.plan.counts import COUNTS
 
-    p = SampleParams(dim=2, L=32, R=0.3, gamma_max=0.5, dgamma=0.01)
-    ref = Simulation(p, np.random.SeedSequence(4))
-    ref.advance()
-    with SparseEventProbe() as probe:
-        sim = Simulation(p, np.random.SeedSequence(4), switch=p.N)
-        sim.advance()
-    # every event but the steps that refill a draw block (the first one included), which run in Python
-    E = sim.rec.counters["events"]
-    assert E > 0 and 0 <= E - probe.events <= 1 + E // 4096
-    with SparseEventProbe() as probe:
-        sim = Simulation(p, np.random.SeedSequence(4))
-        sim.advance()
-    c = sim.rec.counters
-    assert c["sparse_steps"] <= probe.events < c["events"]
-    np.testing.assert_array_equal(sim.result().sigma, ref.result().sigma)
     prof = profile_run(2, 32, 0.3, 0, (0.25, 0.5))
-    assert [r["gamma"] for r in prof] == [0.25, 0.5]
-    assert prof[0]["events"] <= prof[1]["events"] and prof[1]["sparse_events"] <= prof[1]["events"]
+    assert [r["gamma"] for r in prof] == [0.25, 0.5] and all(set(COUNTS) <= set(r) for r in prof)
+    a, b = prof
+    assert 0 < a["sparse_events"] <= b["sparse_events"] and a["events"] <= b["events"]
+    p = SampleParams(dim=2, L=32, R=0.3, gamma_max=0.5, dgamma=0.01)
+    k_star = Simulation(p, 0).fft_switch  # an FFT step has more than k_star sites, a sparse one >= 1
+    assert b["sparse_steps"] <= b["sparse_events"] <= b["events"] - (k_star + 1) * b["fft_steps"]
+    sim = Simulation(p, np.random.SeedSequence(CALIBRATION_SEED, spawn_key=(2, 32, int(round(0.3e9)), 0)))
+    sim.advance()
+    assert {c: b[c] for c in COUNTS} == {c: sim.rec.counters[c] for c in COUNTS}
 
 
 @pytest.mark.slow

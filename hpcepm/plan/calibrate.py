@@ -117,7 +117,12 @@ def points_from_results(path: str) -> list[Point]:
             cols = {
                 k: np.asarray(t[k][...])
                 for k in ("dim", "L", "R", "M", "cpu_s", "wall_s", "rank", "host", *FILE_COUNTS)
+                if k != "sparse_events"
             }
+            # an engine counter since 0.3: older files lack it, resumed older rows hold -1 (unknown)
+            cols["sparse_events"] = (np.asarray(t["sparse_events"][...], dtype=float) if "sparse_events" in t
+                                     else np.full(st.shape, np.nan))
+            cols["sparse_events"][cols["sparse_events"] < 0] = np.nan
             # threads: a root attribute since 0.2 (0.1 files have a column)
             cols["threads"] = (np.asarray(t["threads"][...]) if "threads" in t
                                else np.full(st.shape, int(f.attrs.get("threads", 1))))
@@ -154,8 +159,8 @@ def points_from_results(path: str) -> list[Point]:
             busy = busy_of[bytes(cols["host"][i])] * threads
             ts.append(float(tcol[i]) / base.slowdown_factor(dim, L, busy))
         ts_a = np.array(ts)
+        # sparse_events NaN where a row does not know it: then estimated from the calibration (costmodel)
         counts = {c: float(np.mean(cols[c][rows_a])) for c in FILE_COUNTS}
-        counts["sparse_events"] = float("nan")  # not in a result file: estimated from the calibration
         out.append(
             Point(
                 variant,
@@ -178,34 +183,6 @@ def points_from_results(path: str) -> list[Point]:
 # ------------------------------------------------------------------------------------------ engine runs
 
 
-class SparseEventProbe:
-    """Counts the events done in sparse steps, which the engine's counters do not separate from those of
-    FFT steps: while active, engine._sparse_steps (the numba loop of an avalanche's sparse steps) is
-    wrapped and its `events` return value (index 6) summed. A wrapper call per avalanche, nothing else:
-    the results and, within a microsecond per avalanche, the times are those of the plain engine. The
-    steps that refill a draw block run in Python and are not counted (one per 4096 draws at most)."""
-
-    def __init__(self) -> None:
-        self.events = 0
-
-    def __enter__(self) -> SparseEventProbe:
-        from ..model import engine
-
-        self._engine = engine
-        self._orig = engine._sparse_steps
-
-        def wrapped(*args):
-            r = self._orig(*args)
-            self.events += int(r[6])
-            return r
-
-        engine._sparse_steps = wrapped
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._engine._sparse_steps = self._orig
-
-
 def profile_run(
     dim: int,
     L: int,
@@ -217,9 +194,9 @@ def profile_run(
     stop: str = "gamma_max",
     precision: str = "float64",
 ) -> list[dict[str, Any]]:
-    """One engine sample advanced through `gammas`: cumulative counters, events of sparse steps
-    (SparseEventProbe) and CPU/wall seconds at each. With stop dn_final the sample may end before a strain
-    of `gammas`: the later records repeat its final counts."""
+    """One engine sample advanced through `gammas`: its cumulative counters (sparse_events among them: the
+    engine counts the events of its sparse steps) and CPU/wall seconds at each. With stop dn_final the
+    sample may end before a strain of `gammas`: the later records repeat its final counts."""
     from ..model.engine import Simulation
     from ..model.sample import DEFAULT_R_RANDOM_THRESHOLDS, SampleParams
 
@@ -240,21 +217,12 @@ def profile_run(
     sim = Simulation(params, seed)
     out = []
     cpu = wall = 0.0
-    with SparseEventProbe() as probe:
-        for g in sorted(gammas):
-            c0, w0 = time.process_time(), time.perf_counter()
-            sim.advance(g)
-            cpu += time.process_time() - c0
-            wall += time.perf_counter() - w0
-            out.append(
-                {
-                    "gamma": g,
-                    "cpu": cpu,
-                    "wall": wall,
-                    "sparse_events": probe.events,
-                    **{c: int(sim.rec.counters[c]) for c in FILE_COUNTS},
-                }
-            )
+    for g in sorted(gammas):
+        c0, w0 = time.process_time(), time.perf_counter()
+        sim.advance(g)
+        cpu += time.process_time() - c0
+        wall += time.perf_counter() - w0
+        out.append({"gamma": g, "cpu": cpu, "wall": wall, **{c: int(sim.rec.counters[c]) for c in COUNTS}})
     return out
 
 

@@ -21,7 +21,9 @@ from typing import Any
 import numpy as np
 
 COUNTS = ("triggers", "sparse_steps", "events", "fft_steps", "sparse_events")
-FILE_COUNTS = COUNTS[:4]  # what a result file row has
+# What a result file row has: every count (sparse_events since 0.3's engine counter; an older file lacks
+# that column, and a row resumed from an older engine state holds -1 there: unknown)
+FILE_COUNTS = COUNTS
 X0 = 0.4
 TOP_L = 3  # the counts are fitted on this many of the largest L
 
