@@ -237,27 +237,34 @@ def test_invalid_arguments_name_the_parameter(kw, word):
 
 def test_calibration_constants_predict_independent_timings():
     """(a, b, c) measured on three small shapes predict step times measured here independently, on other
-    shapes too, within a factor 6 (an a without its /(k - 1) is 15x off; a loaded machine makes both
-    sides slower alike: minima of repeats).
+    shapes too, within a factor 6 (an a without its /(k - 1) is 15x off).
     a = extra seconds per site per kernel copy (from sparse steps of 9 and 1 sites); the FFT step costs
-    t_sparse(1) - a N + (b log2 N + c) N (the model measure_constants fits)."""
-    a, b, c = pr.measure_constants("float64", shapes=((2, 16), (2, 32), (3, 8)))
-    assert a > 0 and b >= 0 and c >= 0 and b + c > 0
-    for dim, L in ((2, 32), (2, 64), (3, 16)):
-        prop = Propagator((dim, L), 1)
-        N = prop.N
-        s, th, u = np.zeros(N), np.full(N, 1e9), np.zeros(N, dtype=np.int64)
-        rng = np.random.default_rng(L)
-        sites = rng.choice(N, 9, replace=False).astype(np.int64)
-        d = rng.standard_normal(9) * 1e-9
-        reps = max(3, int(4e5 // N))
-        t9 = pr._time(lambda: prop.apply_sparse(s, sites, d, 9, th, 0.0, u), reps)  # noqa: B023
-        t1 = pr._time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps)  # noqa: B023
-        tf = pr._time(lambda: prop.apply_fft(s, sites, d, 9, th, 0.0, u), max(3, reps // 10))  # noqa: B023
-        a_here = (t9 - t1) / (8 * N)
-        fft_model = t1 - a * N + (b * math.log2(N) + c) * N
-        assert 1 / 6 < a_here / a < 6, (dim, L, a_here, a)
-        assert 1 / 6 < tf / fft_model < 6, (dim, L, tf, fft_model)
+    t_sparse(1) - a N + (b log2 N + c) N (the model measure_constants fits).
+    The two sides are measured interleaved, A B A B A B (constants, then the timings, three rounds), and
+    each ratio is the median over the rounds: a burst of load from other processes on a shared machine
+    inflates one round, not one side of the comparison (measured minutes apart it once did)."""
+    ratios: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    for _ in range(3):
+        a, b, c = pr.measure_constants("float64", shapes=((2, 16), (2, 32), (3, 8)))
+        assert a > 0 and b >= 0 and c >= 0 and b + c > 0
+        for dim, L in ((2, 32), (2, 64), (3, 16)):
+            prop = Propagator((dim, L), 1)
+            N = prop.N
+            s, th, u = np.zeros(N), np.full(N, 1e9), np.zeros(N, dtype=np.int64)
+            rng = np.random.default_rng(L)
+            sites = rng.choice(N, 9, replace=False).astype(np.int64)
+            d = rng.standard_normal(9) * 1e-9
+            reps = max(3, int(4e5 // N))
+            t9 = pr._time(lambda: prop.apply_sparse(s, sites, d, 9, th, 0.0, u), reps)  # noqa: B023
+            t1 = pr._time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps)  # noqa: B023
+            tf = pr._time(lambda: prop.apply_fft(s, sites, d, 9, th, 0.0, u), max(3, reps // 10))  # noqa: B023
+            a_here = (t9 - t1) / (8 * N)
+            fft_model = t1 - a * N + (b * math.log2(N) + c) * N
+            ratios.setdefault((dim, L), []).append((a_here / a, tf / fft_model))
+    for shape, rs in ratios.items():
+        ra, rf = np.median(np.array(rs), axis=0)
+        assert 1 / 6 < ra < 6, (shape, rs)
+        assert 1 / 6 < rf < 6, (shape, rs)
 
 
 def test_calibrate_cli_rejects_unknown_flags(capsys):
