@@ -135,7 +135,8 @@ def test_float32_result_is_pinned():
 
 
 PINNED32 = (0.4375, "0x1.6791fb37060c4p-3",
-            {"triggers": 26, "steps": 83, "events": 256, "fft_steps": 8, "sparse_steps": 75},
+            {"triggers": 26, "steps": 83, "events": 256, "fft_steps": 8, "sparse_steps": 75,
+             "sparse_events": 165},
             "511d5129dd2aad130d807cd91ea0bcaafc3160e0b0e21677219211fccf1825ce")
 
 

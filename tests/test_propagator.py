@@ -4,6 +4,7 @@ the kernel layouts, and float32 against float64 (thread counts: tests/test_threa
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -240,12 +241,14 @@ def test_calibration_constants_predict_independent_timings():
     shapes too, within a factor 6 (an a without its /(k - 1) is 15x off).
     a = extra seconds per site per kernel copy (from sparse steps of 9 and 1 sites); the FFT step costs
     t_sparse(1) - a N + (b log2 N + c) N (the model measure_constants fits).
-    The two sides are measured interleaved, A B A B A B (constants, then the timings, three rounds), and
-    each ratio is the median over the rounds: a burst of load from other processes on a shared machine
-    inflates one round, not one side of the comparison (measured minutes apart it once did)."""
+    Both sides in CPU time of this process (on a machine with more runnable processes than cores, wall
+    times stretch several-fold, one batch more than another: a from wall times came out 7x a_here), and
+    measured interleaved, A B A B A B (constants, then the timings, three rounds), each ratio the median
+    over the rounds: a burst of load inflates one round, not one side of the comparison."""
+    cpu = time.process_time
     ratios: dict[tuple[int, int], list[tuple[float, float]]] = {}
     for _ in range(3):
-        a, b, c = pr.measure_constants("float64", shapes=((2, 16), (2, 32), (3, 8)))
+        a, b, c = pr.measure_constants("float64", shapes=((2, 16), (2, 32), (3, 8)), clock=cpu)
         assert a > 0 and b >= 0 and c >= 0 and b + c > 0
         for dim, L in ((2, 32), (2, 64), (3, 16)):
             prop = Propagator((dim, L), 1)
@@ -255,9 +258,10 @@ def test_calibration_constants_predict_independent_timings():
             sites = rng.choice(N, 9, replace=False).astype(np.int64)
             d = rng.standard_normal(9) * 1e-9
             reps = max(3, int(4e5 // N))
-            t9 = pr._time(lambda: prop.apply_sparse(s, sites, d, 9, th, 0.0, u), reps)  # noqa: B023
-            t1 = pr._time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps)  # noqa: B023
-            tf = pr._time(lambda: prop.apply_fft(s, sites, d, 9, th, 0.0, u), max(3, reps // 10))  # noqa: B023
+            t9 = pr._time(lambda: prop.apply_sparse(s, sites, d, 9, th, 0.0, u), reps, clock=cpu)  # noqa: B023
+            t1 = pr._time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps, clock=cpu)  # noqa: B023
+            tf = pr._time(lambda: prop.apply_fft(s, sites, d, 9, th, 0.0, u), max(3, reps // 10),  # noqa: B023
+                          clock=cpu)
             a_here = (t9 - t1) / (8 * N)
             fft_model = t1 - a * N + (b * math.log2(N) + c) * N
             ratios.setdefault((dim, L), []).append((a_here / a, tf / fft_model))

@@ -51,30 +51,71 @@ def test_records_cross_into_numba_as_wire_and_out_as_tuple():
                       True, 0, 0, 0, 0, 0.0, 1, 10)
 
 
-_RELOAD = """
+# Each in a process of its own: the timer alone (the way a calibration starts it), and the engine.
+_RELOAD = ("""
 import numpy as np
-from hpcepm.model.engine import Simulation
-from hpcepm.model.sample import SampleParams
 from hpcepm.plan.units import Bench
 b = Bench(2, 16)
 b.th[b.pool[:3].ravel()] = 1e-3
-nu = b.sparse(8, 3)
-sim = Simulation(SampleParams(dim=2, L=16, R=0.3, gamma_max=0.3, dgamma=0.1), 1)
+s0 = b.s.copy()
+nu = b.sparse(8, 3)  # first: the reloaded timer before anything else of numba ran in this process
+ref, u, nu_ref = s0.copy(), b.unstable.copy(), 0
+for r in range(3):
+    nu_ref += b.prop.apply_sparse(ref, b.pool[r], b.d, 8, b.th, 0.0, u)
+print(nu, nu_ref, bool(np.array_equal(ref, b.s)))
+""", """
+from hpcepm.model.engine import Simulation
+from hpcepm.model.sample import SampleParams
+sim = Simulation(SampleParams(dim=2, L=16, R=0.3, gamma_max=1.0, dgamma=0.1), 1)
 sim.advance()
-print(nu, sim.rec.counters["sparse_events"], float(np.abs(b.s).sum()).hex(), sim.s.sum().hex())
-"""
+print(sim.rec.counters["sparse_events"], sim.s.sum().hex())
+""")
 
 
-def test_cached_loops_reload_in_fresh_processes():
+@pytest.mark.parametrize("which", [0, 1], ids=["units_timer", "engine"])
+def test_cached_loops_reload_in_fresh_processes(which):
     """Every loop on the records is cached on disk (plan.units._sparse_loop too): the same answer from the
-    process that may compile them and from a fresh one that reloads them (a reload once crashed)."""
+    process that may compile them and from a fresh one that reloads them (the timer's reload crashed
+    until Bench.sparse started numba's thread pool first)."""
     outs = []
     for _ in range(2):
-        p = subprocess.run([sys.executable, "-c", _RELOAD], capture_output=True, text=True, cwd=REPO,
+        p = subprocess.run([sys.executable, "-c", _RELOAD[which]], capture_output=True, text=True, cwd=REPO,
                            timeout=900)
         assert p.returncode == 0, p.stderr[-2000:]
         outs.append(p.stdout)
     assert outs[0] == outs[1] and int(outs[0].split()[0]) > 0
+    if which == 0:  # the timer's steps are the public apply_sparse's (a bad reload returned 0 sites)
+        nu, nu_ref, same = outs[0].split()
+        assert nu == nu_ref and same == "True", outs[0]
+
+
+_PREPARE = """
+import numpy as np
+from hpcepm.model.propagator import Propagator
+p = Propagator((2, 16), 1)
+p.apply_sparse(np.zeros(p.N), np.array([3], dtype=np.int64), np.array([1e-9]), 1, np.ones(p.N), 0.0,
+               np.zeros(p.N, dtype=np.int64))
+"""
+
+
+@pytest.mark.slow
+def test_cached_loops_reload_after_compiling_in_pieces(tmp_path):
+    """The order that crashed, in a fresh numba cache: the kernel compiled by one process, the loops that
+    call it (engine, timer) by the next with the kernel reloaded, then each reloaded by a third: every
+    process runs, with the same answers (workers.start_pool; without it the third ones crashed)."""
+    import os
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+
+    def run(code: str) -> str:
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
+                           timeout=1200, env=env)
+        assert p.returncode == 0, (p.returncode, p.stderr[-2000:])
+        return p.stdout
+
+    run(_PREPARE)
+    for code in _RELOAD:
+        assert run(code) == run(code)
 
 
 # ---- the sparse_events counter -------------------------------------------------------------------

@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
@@ -49,7 +50,7 @@ from .memory import LAYOUT_PLANES, LAYOUT_ROWS, LAYOUT_ROWS2, choose_layout
 from .records import wire
 from .sample import PRECISIONS
 from .sparse import SparseContext, sparse_apply_scan_wire
-from .workers import use_threads
+from .workers import start_pool, use_threads
 
 # Cost-model constants (a, b, c) in seconds per precision, measured by `measure_constants` on the 2-core
 # development machine, shapes 2D L = 64..256 and 3D L = 16, 32, one thread. float64 (two runs agreeing
@@ -162,6 +163,7 @@ class Propagator:
     def __init__(self, kernel: Kernel | tuple[int, int], threads: int = 1, switch: int | None = None,
                  layout: int | None = None, precision: str = "float64") -> None:
         self.threads = check_threads(threads)
+        start_pool()  # before any sparse loop runs (workers.start_pool: a cached reload crashed without)
         self.precision = check_precision(precision)
         self.dtype = np.dtype(precision)
         if isinstance(kernel, Kernel):
@@ -305,14 +307,14 @@ class Propagator:
 # calibration
 
 
-def _time(fn, reps: int, repeats: int = 5) -> float:
+def _time(fn, reps: int, repeats: int = 5, clock: Callable[[], float] = time.perf_counter) -> float:
     fn()
     best = math.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(reps):
             fn()
-        best = min(best, (time.perf_counter() - t0) / reps)
+        best = min(best, (clock() - t0) / reps)
     return best
 
 
@@ -320,12 +322,14 @@ SMALL_SHAPES = ((2, 64), (2, 128), (2, 256), (3, 16), (3, 32))
 LARGE_SHAPES = ((2, 512), (2, 1024), (2, 2048), (3, 64), (3, 96))
 
 
-def measure_constants(precision: str = "float64", shapes=SMALL_SHAPES,
-                      work: float = 2e6) -> tuple[float, float, float]:
+def measure_constants(precision: str = "float64", shapes=SMALL_SHAPES, work: float = 2e6,
+                      clock: Callable[[], float] = time.perf_counter) -> tuple[float, float, float]:
     """Measure (a, b, c) on this machine, one thread. a: the extra time per site per added kernel copy,
     from sparse steps of 1 and 16 sites; (b, c): least squares of the FFT step's time per site beyond the
     sparse one-site step, t / N = b log2 N + c (relative errors weigh every shape alike). Each time is
-    the minimum of 5 repeats, so that load from other processes inflates nothing systematically."""
+    the minimum of 5 repeats, so that load from other processes inflates nothing systematically; `clock`
+    time.process_time leaves out the time slices other processes take (a machine with more runnable
+    processes than cores stretches wall times several-fold, one batch more than another)."""
     a_vals, rows, ts = [], [], []
     rng = np.random.default_rng(0)
     dt = np.dtype(check_precision(precision))
@@ -339,10 +343,11 @@ def measure_constants(precision: str = "float64", shapes=SMALL_SHAPES,
         sites = rng.choice(N, size=k, replace=False).astype(np.int64)
         d = rng.standard_normal(k) * 1e-9
         reps = max(3, int(work // N))
-        t_sp = _time(lambda: prop.apply_sparse(s, sites, d, k, th, 0.0, u), reps)  # noqa: B023
-        t_sp1 = _time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps)  # noqa: B023
+        t_sp = _time(lambda: prop.apply_sparse(s, sites, d, k, th, 0.0, u), reps, clock=clock)  # noqa: B023
+        t_sp1 = _time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps, clock=clock)  # noqa: B023
         a_vals.append((t_sp - t_sp1) / ((k - 1) * N))
-        t_fft = _time(lambda: prop.apply_fft(s, sites, d, k, th, 0.0, u), max(3, reps // 10))  # noqa: B023
+        t_fft = _time(lambda: prop.apply_fft(s, sites, d, k, th, 0.0, u), max(3, reps // 10),  # noqa: B023
+                      clock=clock)
         rows.append([math.log2(N), 1.0])
         ts.append((t_fft - t_sp1) / N + a_vals[-1])  # cost_fft - cost_sparse(1) + a N, per site
     a = float(np.median(a_vals))

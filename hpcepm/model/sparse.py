@@ -45,8 +45,8 @@ from .memory import LAYOUT_PLANES, LAYOUT_ROWS2
 
 class SparseContext(NamedTuple):
     """What sparse_apply_scan needs of the propagator besides the step itself (Propagator.sparse_context()).
-    A record, read by field name in numba: a caller cannot hand the fields over in another order (a field
-    of the wrong name or type does not compile).
+    A record (records.py), read by field name in numba: no caller hands the fields over in an order of its
+    own, and another record in its place does not compile.
 
     kern      the kernel in `layout`'s form (module docstring), of the field's type
     layout    LAYOUT_ROWS, LAYOUT_ROWS2 or LAYOUT_PLANES

@@ -35,6 +35,14 @@ def numba_threads(threads: int) -> int:
     return t
 
 
+def start_pool() -> None:
+    """Start numba's thread pool now (numba.get_num_threads starts it). A loop loaded from numba's disk
+    cache that takes records (records.py) and links the parallel sparse loops crashed (segmentation
+    fault) when it ran first in a process whose pool was not started: Propagator() calls this, so that
+    every sparse loop runs after it (tests/test_records.py)."""
+    numba.get_num_threads()
+
+
 def use_threads(threads: int) -> None:
     """Set numba's thread count for parallel loops started from the calling thread."""
     t = numba_threads(threads)

@@ -71,7 +71,7 @@ def _sparse_loop(reps, s, ctx_w, pool, k, d, th, unstable):
     records.wire(Propagator.sparse_context()), rebuilt into the record the engine's kernel reads by field
     name, so the timer cannot drift from the kernel's arguments (another record does not compile here).
     Cached on disk (numba 0.68): reloaded from the cache it needs numba's thread pool started first, which
-    Bench.sparse does (a test runs the cached reload in fresh processes)."""
+    the Propagator does (model.workers.start_pool; tests/test_records.py reloads it in fresh processes)."""
     ctx = SparseContext(*ctx_w)
     nu = 0
     for r in range(reps):
@@ -107,10 +107,8 @@ class Bench:
     def sparse(self, k: int, reps: int = 1) -> int:
         """reps sparse steps of k sites of the pool (8 at most: the scratch of sparse_context holds k_star),
         the r-th on pool set r mod POOL; returns the scan's count of unstable sites summed over them."""
-        # Always, even for one thread: it starts numba's thread pool, which _sparse_loop reloaded from the
-        # disk cache needs before its first call (it links the parallel row loops; reloaded into a process
-        # whose pool was not started yet it crashed, a segmentation fault: tests/test_records.py)
-        use_threads(self.prop.threads)
+        if self.prop.parallel:
+            use_threads(self.prop.threads)
         return int(_sparse_loop(reps, self.s, wire(self.prop.sparse_context()), self.pool, k, self.d, self.th,
                                 self.unstable))
 
