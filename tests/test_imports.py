@@ -16,7 +16,6 @@ Attributes of other objects (instances) cannot be resolved by reading the source
 from __future__ import annotations
 
 import ast
-import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,14 +119,8 @@ def all_violations() -> list[str]:
     return out
 
 
-# Uses owned by another change in flight (issue 18): plan.calibrate.SparseEventProbe wraps the engine's
-# private sparse-step loop; the engine's own `sparse_events` counter replaces it. Remove the entry with it.
-PENDING = frozenset({"hpcepm.plan.calibrate: hpcepm.model.engine._sparse_steps"})
-
-
 def test_no_module_uses_another_packages_private_names():
-    found = {re.sub(r":\d+:", ":", v).split(" (")[0] for v in all_violations()}
-    assert found - PENDING == set(), sorted(all_violations())
+    assert all_violations() == []
 
 
 def test_the_rule_sees_each_kind_of_use():

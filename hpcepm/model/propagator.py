@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
@@ -46,9 +47,10 @@ from . import sparse
 from .fftpath import SPLIT_MIN_N, FFTPlan
 from .kernel import Kernel, build_kernel, check_shape, make_kernel
 from .memory import LAYOUT_PLANES, LAYOUT_ROWS, LAYOUT_ROWS2, choose_layout
+from .records import wire
 from .sample import PRECISIONS
-from .sparse import sparse_apply_scan
-from .workers import use_threads
+from .sparse import SparseContext, sparse_apply_scan_wire
+from .workers import start_pool, use_threads
 
 # Cost-model constants (a, b, c) in seconds per precision, measured by `measure_constants` on the 2-core
 # development machine, shapes 2D L = 64..256 and 3D L = 16, 32, one thread. float64 (two runs agreeing
@@ -161,6 +163,7 @@ class Propagator:
     def __init__(self, kernel: Kernel | tuple[int, int], threads: int = 1, switch: int | None = None,
                  layout: int | None = None, precision: str = "float64") -> None:
         self.threads = check_threads(threads)
+        start_pool()  # before any sparse loop runs (workers.start_pool: a cached reload crashed without)
         self.precision = check_precision(precision)
         self.dtype = np.dtype(precision)
         if isinstance(kernel, Kernel):
@@ -197,20 +200,32 @@ class Propagator:
         self._nch = -(-units // self._chrows)
         self._counts = np.zeros(self._nch, dtype=np.int64)
         self._dummy_f = np.zeros(1, dtype=self.dtype)
-        # > 0: every threshold equals this value (1 in every variant but random_thresholds): the adds do not
-        # read th.
-        # Set by the engine, which knows its thresholds never change; results are the same bits.
-        self.uniform_threshold = 0.0
         self._dummy_i = np.zeros(1, dtype=np.int64)
+        self._uniform = 0.0
+        self._ctx_w: tuple = ()  # records.wire(sparse_context()), rebuilt when a field of it changes
 
-    def sparse_args(self) -> tuple:
-        """(kern, layout, n0, n1, n2, c0, c1, c2, dk, rmin, par, nch, chrows, counts, tu): the first arguments
-        of sparse.sparse_apply_scan from numba code (chrows: rows, or x-planes for the plane table, per
-        parallel chunk); the scratch c0, c1, c2, dk holds k_star sites (that code must send larger steps
-        to apply_scan). Call workers.use_threads(threads) first when par."""
+    @property
+    def uniform_threshold(self) -> float:
+        """> 0: every threshold equals this value (1 in every variant but random_thresholds): the adds do
+        not read th. Set by the engine, which knows its thresholds never change; the same bits either way."""
+        return self._uniform
+
+    @uniform_threshold.setter
+    def uniform_threshold(self, value: float) -> None:
+        self._uniform = float(value)
+        self._ctx_w = ()
+
+    def sparse_context(self) -> SparseContext:
+        """The propagator's part of a sparse step from numba code: sparse.sparse_apply_scan(s, ctx, sites, d,
+        k, th, offset, unstable, do_scan) with ctx = this record (its scratch c0, c1, c2, dk holds k_star
+        sites: that code must send larger steps to apply_scan). A new record per call (it reflects
+        uniform_threshold now); call workers.use_threads(threads) first when ctx.par."""
         c = self._coords
-        return (self._kern, self.layout, *self._dims, c[0], c[1], c[2], self._dk, self.rmin, self.parallel,
-                self._nch, self._chrows, self._counts, self.uniform_threshold)
+        n0, n1, n2 = self._dims
+        return SparseContext(kern=self._kern, layout=int(self.layout), n0=int(n0), n1=int(n1), n2=int(n2),
+                             c0=c[0], c1=c[1], c2=c[2], dk=self._dk, rmin=self.rmin, par=bool(self.parallel),
+                             nch=int(self._nch), chrows=int(self._chrows), counts=self._counts,
+                             tu=float(self.uniform_threshold))
 
     def uses_fft(self, k: int) -> bool:
         return k > self.k_star
@@ -250,12 +265,14 @@ class Propagator:
         if k > self._coords.shape[1]:  # only when a caller forces large sparse steps: grow once
             self._coords = np.empty((3, min(self.N, 2 * k)), dtype=np.int64)
             self._dk = np.empty(self._coords.shape[1], dtype=self.dtype)
+            self._ctx_w = ()
         if self.parallel:
             use_threads(self.threads)
-        args = self.sparse_args()
         if not do_scan:
             th, unstable = self._dummy_f, self._dummy_i
-        return sparse_apply_scan(s, *args, sites, d, k, th, offset, unstable, do_scan)
+        if not self._ctx_w:
+            self._ctx_w = wire(self.sparse_context())
+        return sparse_apply_scan_wire(s, self._ctx_w, sites, d, k, th, offset, unstable, do_scan)
 
     def apply_fft(self, s, sites, d, k, th=None, offset=0.0, unstable=None) -> int:
         do_scan = th is not None
@@ -290,14 +307,14 @@ class Propagator:
 # calibration
 
 
-def _time(fn, reps: int, repeats: int = 5) -> float:
+def _time(fn, reps: int, repeats: int = 5, clock: Callable[[], float] = time.perf_counter) -> float:
     fn()
     best = math.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(reps):
             fn()
-        best = min(best, (time.perf_counter() - t0) / reps)
+        best = min(best, (clock() - t0) / reps)
     return best
 
 
@@ -305,12 +322,14 @@ SMALL_SHAPES = ((2, 64), (2, 128), (2, 256), (3, 16), (3, 32))
 LARGE_SHAPES = ((2, 512), (2, 1024), (2, 2048), (3, 64), (3, 96))
 
 
-def measure_constants(precision: str = "float64", shapes=SMALL_SHAPES,
-                      work: float = 2e6) -> tuple[float, float, float]:
+def measure_constants(precision: str = "float64", shapes=SMALL_SHAPES, work: float = 2e6,
+                      clock: Callable[[], float] = time.perf_counter) -> tuple[float, float, float]:
     """Measure (a, b, c) on this machine, one thread. a: the extra time per site per added kernel copy,
     from sparse steps of 1 and 16 sites; (b, c): least squares of the FFT step's time per site beyond the
     sparse one-site step, t / N = b log2 N + c (relative errors weigh every shape alike). Each time is
-    the minimum of 5 repeats, so that load from other processes inflates nothing systematically."""
+    the minimum of 5 repeats, so that load from other processes inflates nothing systematically; `clock`
+    time.process_time leaves out the time slices other processes take (a machine with more runnable
+    processes than cores stretches wall times several-fold, one batch more than another)."""
     a_vals, rows, ts = [], [], []
     rng = np.random.default_rng(0)
     dt = np.dtype(check_precision(precision))
@@ -324,10 +343,11 @@ def measure_constants(precision: str = "float64", shapes=SMALL_SHAPES,
         sites = rng.choice(N, size=k, replace=False).astype(np.int64)
         d = rng.standard_normal(k) * 1e-9
         reps = max(3, int(work // N))
-        t_sp = _time(lambda: prop.apply_sparse(s, sites, d, k, th, 0.0, u), reps)  # noqa: B023
-        t_sp1 = _time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps)  # noqa: B023
+        t_sp = _time(lambda: prop.apply_sparse(s, sites, d, k, th, 0.0, u), reps, clock=clock)  # noqa: B023
+        t_sp1 = _time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps, clock=clock)  # noqa: B023
         a_vals.append((t_sp - t_sp1) / ((k - 1) * N))
-        t_fft = _time(lambda: prop.apply_fft(s, sites, d, k, th, 0.0, u), max(3, reps // 10))  # noqa: B023
+        t_fft = _time(lambda: prop.apply_fft(s, sites, d, k, th, 0.0, u), max(3, reps // 10),  # noqa: B023
+                      clock=clock)
         rows.append([math.log2(N), 1.0])
         ts.append((t_fft - t_sp1) / N + a_vals[-1])  # cost_fft - cost_sparse(1) + a N, per site
     a = float(np.median(a_vals))

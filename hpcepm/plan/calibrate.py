@@ -149,6 +149,7 @@ def points_from_results(path: str) -> list[Point]:
             busy = busy_of[bytes(camp.host[i])] * threads
             ts.append(float(tcol[i]) / base.slowdown_factor(dim, L, busy))
         ts_a = np.array(ts)
+        # sparse_events NaN where a row does not know it: then estimated from the calibration (costmodel)
         counts = {c: float(np.mean(cols[c][rows_a])) for c in FILE_COUNTS}
         sparse = cols.get("sparse_events")
         counts["sparse_events"] = (float(np.mean(sparse[rows_a])) if sparse is not None
@@ -175,34 +176,6 @@ def points_from_results(path: str) -> list[Point]:
 # ------------------------------------------------------------------------------------------ engine runs
 
 
-class SparseEventProbe:
-    """Counts the events done in sparse steps, which the engine's counters do not separate from those of
-    FFT steps: while active, engine._sparse_steps (the numba loop of an avalanche's sparse steps) is
-    wrapped and its `events` return value (index 6) summed. A wrapper call per avalanche, nothing else:
-    the results and, within a microsecond per avalanche, the times are those of the plain engine. The
-    steps that refill a draw block run in Python and are not counted (one per 4096 draws at most)."""
-
-    def __init__(self) -> None:
-        self.events = 0
-
-    def __enter__(self) -> SparseEventProbe:
-        from ..model import engine
-
-        self._engine = engine
-        self._orig = engine._sparse_steps
-
-        def wrapped(*args):
-            r = self._orig(*args)
-            self.events += int(r[6])
-            return r
-
-        engine._sparse_steps = wrapped
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._engine._sparse_steps = self._orig
-
-
 def profile_run(
     dim: int,
     L: int,
@@ -214,9 +187,9 @@ def profile_run(
     stop: str = "gamma_max",
     precision: str = "float64",
 ) -> list[dict[str, Any]]:
-    """One engine sample advanced through `gammas`: cumulative counters, events of sparse steps
-    (SparseEventProbe) and CPU/wall seconds at each. With stop dn_final the sample may end before a strain
-    of `gammas`: the later records repeat its final counts."""
+    """One engine sample advanced through `gammas`: its cumulative counters (sparse_events among them: the
+    engine counts the events of its sparse steps) and CPU/wall seconds at each. With stop dn_final the
+    sample may end before a strain of `gammas`: the later records repeat its final counts."""
     from ..model.engine import Simulation
     from ..model.sample import DEFAULT_R_RANDOM_THRESHOLDS, SampleParams
 
@@ -237,21 +210,12 @@ def profile_run(
     sim = Simulation(params, seed)
     out = []
     cpu = wall = 0.0
-    with SparseEventProbe() as probe:
-        for g in sorted(gammas):
-            c0, w0 = time.process_time(), time.perf_counter()
-            sim.advance(g)
-            cpu += time.process_time() - c0
-            wall += time.perf_counter() - w0
-            out.append(
-                {
-                    "gamma": g,
-                    "cpu": cpu,
-                    "wall": wall,
-                    "sparse_events": probe.events,
-                    **{c: int(sim.rec.counters[c]) for c in FILE_COUNTS},
-                }
-            )
+    for g in sorted(gammas):
+        c0, w0 = time.process_time(), time.perf_counter()
+        sim.advance(g)
+        cpu += time.process_time() - c0
+        wall += time.perf_counter() - w0
+        out.append({"gamma": g, "cpu": cpu, "wall": wall, **{c: int(sim.rec.counters[c]) for c in COUNTS}})
     return out
 
 
