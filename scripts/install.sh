@@ -13,6 +13,10 @@ DEPS=${HPCEPM_SYSTEM_DEPS:-apt}
 H5PY_VERSION=${H5PY_VERSION:-3.15.1}
 MPI4PY_VERSION=${MPI4PY_VERSION:-4.1.2}
 log() { echo "[install] $*" >&2; }
+# Compiler processes for the source builds: h5py's ~25 extension modules compile in parallel through
+# setuptools' build_ext --parallel, set by a distutils config file (DIST_EXTRA_CONFIG) because pip wheel
+# has no portable way to pass a build_ext option. mpi4py is one large C file: nothing to split.
+JOBS=${HPCEPM_BUILD_JOBS:-$(nproc 2>/dev/null || echo 2)}
 
 if [ "$DEPS" = apt ]; then
   HDF5_DIR=${HDF5_DIR:-/usr/lib/x86_64-linux-gnu/hdf5/openmpi}
@@ -50,15 +54,33 @@ abi="$($VENV/bin/python -c 'import sys;print(f"cp{sys.version_info[0]}{sys.versi
 mpitag="$(mpicc --showme:version 2>/dev/null | tr -cd '[:alnum:].' | cut -c1-40 || echo mpi)"
 tagdir="$CACHE/$abi-$mpitag-$(echo "$HDF5_DIR" | sha256sum | cut -c1-8)"
 mkdir -p "$tagdir"
+# The binary (wheel) dependencies install while mpi4py compiles on one core: the build runs in pip's
+# isolated build environment, so the two never touch the same files.
+deps="$("$VENV/bin/python" - <<'PY'
+import tomllib
+p = tomllib.load(open("pyproject.toml", "rb"))["project"]
+reqs = p["dependencies"] + [r for extra in ("analysis", "test") for r in p["optional-dependencies"][extra]]
+print(" ".join(r for r in reqs if not r.lower().startswith(("mpi4py", "h5py"))))
+PY
+)"
+log "installing the wheel dependencies ($deps) beside the source builds"
+# shellcheck disable=SC2086
+$PIP install -q $deps &
+deps_pid=$!
 if ! ls "$tagdir"/mpi4py-"$MPI4PY_VERSION"-*.whl >/dev/null 2>&1; then
   log "building mpi4py $MPI4PY_VERSION against $(command -v mpicc)"
   CC=mpicc $PIP wheel -q --no-deps --no-binary=mpi4py -w "$tagdir" "mpi4py==$MPI4PY_VERSION"
 fi
+wait "$deps_pid" || { echo "install: pip install of the wheel dependencies failed" >&2; exit 1; }
 $PIP install -q --no-deps "$tagdir"/mpi4py-"$MPI4PY_VERSION"-*.whl
 if ! ls "$tagdir"/h5py-"$H5PY_VERSION"-*.whl >/dev/null 2>&1; then
   log "building h5py $H5PY_VERSION against parallel HDF5 in $HDF5_DIR (a few minutes, once)"
-  CC=mpicc HDF5_MPI=ON HDF5_DIR="$HDF5_DIR" $PIP wheel -q --no-deps --no-binary=h5py --no-build-isolation \
-    -w "$tagdir" "h5py==$H5PY_VERSION"
+  cfg="$(mktemp)"
+  printf '[build_ext]\nparallel = %s\n' "$JOBS" > "$cfg"
+  log "  (compiling with $JOBS processes; HPCEPM_BUILD_JOBS sets it)"
+  CC=mpicc HDF5_MPI=ON HDF5_DIR="$HDF5_DIR" DIST_EXTRA_CONFIG="$cfg" $PIP wheel -q --no-deps --no-binary=h5py \
+    --no-build-isolation -w "$tagdir" "h5py==$H5PY_VERSION" || { rm -f "$cfg"; exit 1; }
+  rm -f "$cfg"
 fi
 $PIP install -q --no-deps "$tagdir"/h5py-"$H5PY_VERSION"-*.whl
 $PIP install -q -e ".[analysis,test]"
