@@ -149,9 +149,10 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
     (
         "planner memory in float64",
         "hpcepm/plan/planner.py",
-        "        precision=job.precision,\n",
-        '        precision="float64",\n',
-        ["tests/test_plan.py::test_precision_factor_prices_float32"],
+        "    sizes = params_by_size(job)",
+        '    sizes = {k: __import__("dataclasses").replace(p, precision="float64")\n'
+        "             for k, p in params_by_size(job).items()}",
+        ["tests/test_memory_sizes.py::test_memory_float32_plan_below_float64_by_the_arrays"],
     ),
     (
         "planner time without the precision ratio",

@@ -307,7 +307,10 @@ class Propagator:
 # calibration
 
 
-def _time(fn, reps: int, repeats: int = 5, clock: Callable[[], float] = time.perf_counter) -> float:
+def best_time(fn: Callable[[], object], reps: int, repeats: int = 5,
+              clock: Callable[[], float] = time.perf_counter) -> float:
+    """Seconds per call of fn: min over `repeats` rounds of (clock time of `reps` calls) / reps, after one
+    call to warm the caches. The calibration's one timer (here and hpcepm.plan.units)."""
     fn()
     best = math.inf
     for _ in range(repeats):
@@ -343,10 +346,10 @@ def measure_constants(precision: str = "float64", shapes=SMALL_SHAPES, work: flo
         sites = rng.choice(N, size=k, replace=False).astype(np.int64)
         d = rng.standard_normal(k) * 1e-9
         reps = max(3, int(work // N))
-        t_sp = _time(lambda: prop.apply_sparse(s, sites, d, k, th, 0.0, u), reps, clock=clock)  # noqa: B023
-        t_sp1 = _time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps, clock=clock)  # noqa: B023
+        t_sp = best_time(lambda: prop.apply_sparse(s, sites, d, k, th, 0.0, u), reps, clock=clock)  # noqa: B023
+        t_sp1 = best_time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps, clock=clock)  # noqa: B023
         a_vals.append((t_sp - t_sp1) / ((k - 1) * N))
-        t_fft = _time(lambda: prop.apply_fft(s, sites, d, k, th, 0.0, u), max(3, reps // 10),  # noqa: B023
+        t_fft = best_time(lambda: prop.apply_fft(s, sites, d, k, th, 0.0, u), max(3, reps // 10),  # noqa: B023
                       clock=clock)
         rows.append([math.log2(N), 1.0])
         ts.append((t_fft - t_sp1) / N + a_vals[-1])  # cost_fft - cost_sparse(1) + a N, per site

@@ -41,6 +41,7 @@ from collections.abc import Callable, Sequence
 import numba
 import numpy as np
 
+from ..model.propagator import best_time
 from ..model.records import wire
 from ..model.sparse import SparseContext, sparse_apply_scan
 from ..model.workers import use_threads
@@ -48,17 +49,9 @@ from ..model.workers import use_threads
 UNIT_NAMES = ("trigger", "sparse1", "site", "fft")
 
 
-def _best(
-    fn: Callable[[], object], reps: int, repeats: int, clock: Callable[[], float] = time.process_time
-) -> float:
-    fn()
-    best = math.inf
-    for _ in range(repeats):
-        t0 = clock()
-        for _ in range(reps):
-            fn()
-        best = min(best, (clock() - t0) / reps)
-    return best
+def _best(fn: Callable[[], object], reps: int, repeats: int,
+          clock: Callable[[], float] = time.process_time) -> float:
+    return best_time(fn, reps, repeats, clock)  # CPU time by default: the cost model's unit
 
 
 POOL = 64  # site sets cycled through: the steps' kernel rows come from all over the kernel (or its plane
