@@ -258,10 +258,10 @@ def test_calibration_constants_predict_independent_timings():
             sites = rng.choice(N, 9, replace=False).astype(np.int64)
             d = rng.standard_normal(9) * 1e-9
             reps = max(3, int(4e5 // N))
-            t9 = pr._time(lambda: prop.apply_sparse(s, sites, d, 9, th, 0.0, u), reps, clock=cpu)  # noqa: B023
-            t1 = pr._time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps, clock=cpu)  # noqa: B023
-            tf = pr._time(lambda: prop.apply_fft(s, sites, d, 9, th, 0.0, u), max(3, reps // 10),  # noqa: B023
-                          clock=cpu)
+            t9 = pr.best_time(lambda: prop.apply_sparse(s, sites, d, 9, th, 0.0, u), reps, clock=cpu)  # noqa: B023
+            t1 = pr.best_time(lambda: prop.apply_sparse(s, sites, d, 1, th, 0.0, u), reps, clock=cpu)  # noqa: B023
+            tf = pr.best_time(lambda: prop.apply_fft(s, sites, d, 9, th, 0.0, u), max(3, reps // 10),  # noqa: B023
+                              clock=cpu)
             a_here = (t9 - t1) / (8 * N)
             fft_model = t1 - a * N + (b * math.log2(N) + c) * N
             ratios.setdefault((dim, L), []).append((a_here / a, tf / fft_model))
