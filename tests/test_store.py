@@ -144,7 +144,7 @@ def test_write_result_status_last(tmp_path, monkeypatch):
     s.close()
     t = st.read_table(tmp_path / "out.h5")
     assert t["tasks/rank"][2] == 3 and t["tasks/host"][2] == b"nodeA" and t["tasks/fft_switch"][2] == 7
-    assert [t[f"tasks/{c}"][2] for c in COUNTERS] == [4, 5, 6, 7, 8]
+    assert [t[f"tasks/{c}"][2] for c in COUNTERS] == [4 + j for j in range(len(COUNTERS))]  # fake_result's
     assert t["tasks/wall_s"][2] == 1.5 and t["tasks/cpu_s"][2] == 1.25
     assert t["obs/gamma_at_dsig_max"][2] == pytest.approx(4.2)
     assert st.rows_done(tmp_path / "out.h5").tolist() == [2]
