@@ -528,7 +528,7 @@ def test_pilot_jobs_feed_the_paper_jobs(dim):
 @pytest.mark.parametrize("dim,L", [(2, 32), (3, 8)])
 def test_unit_timer_runs_the_engines_sparse_kernel(dim, L):
     """The calibration's sparse-step timer (plan.units.Bench.sparse, a numba loop) is the engine's kernel
-    with Propagator.sparse_args(): bitwise the state of the same steps through the public apply_sparse,
+    with Propagator.sparse_context(): bitwise the state of the same steps through the public apply_sparse,
     and the same count of unstable sites. (Its former copy of the argument list drifted from the kernel,
     a broad except hid the error, and the timer silently fell back to one Python call per step.)"""
     from hpcepm.plan.units import POOL, Bench
