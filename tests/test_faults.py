@@ -364,7 +364,9 @@ def test_read_only_mid_run(tmp_path):
         rc = mh.wait_gone(proc, timeout=60)
         took, log = time.monotonic() - t0, (tmp_path / "run.log").read_text()
         assert rc == EXIT_STORAGE and took < LIMIT_S, log
-        assert_one_fault(log, r"write .*ro\.h5.*: \[Errno 30\] Read-only file system")
+        # the first rank to touch the file after the remount reports it: a row write through its open
+        # descriptor, or the open of a rank that had none open (which, depends on the timing)
+        assert_one_fault(log, r"(write|open for writing) .*ro\.h5.*: \[Errno 30\] Read-only file system")
         assert fh.assert_done_rows_intact(mnt / "ro.h5", ref) >= 2
     finally:
         fh.umount(mnt)
