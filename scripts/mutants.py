@@ -3,8 +3,12 @@
     .venv/bin/python scripts/mutants.py [--only NAME ...] [--list] [--keep]
 
 Each mutant is (name, file, the exact text to replace, its replacement, the tests to run). The copy is the
-working tree without .git, .venv and results; its tests import the copy's hpcepm (the script runs pytest
-from the copy, which comes first on sys.path, and the campaign tests put it on PYTHONPATH). A mutant is
+working tree without .git, .venv and results, one for all mutants: each mutant changes its file, runs its
+tests, and puts the file back with its mtime, so that the kernels the control compiled stay valid: a mutant
+outside hpcepm/model/ compiles nothing, one inside compiles into a fresh cache (hpcepm/_numba.py names the
+cache after a hash of the model's sources). Its tests
+import the copy's hpcepm (the script runs pytest from the copy, which comes first on sys.path, and the
+campaign tests put it on PYTHONPATH). A mutant is
 "caught" when its tests fail, "SURVIVED" when they pass (a hole in the suite), "stale" when its text is no
 longer in the file (update the list). Grow the list with every issue: a new convention, a new test.
 Exit code: the number of survivors (stale mutants count too).
@@ -23,6 +27,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 T = "tests/test_stops.py"
 CB = "tests/test_campaign_behaviour.py"
+MS = "tests/test_memory_sizes.py"
 AVAL = ("        if result.avalanches is not None:\n"
         "            save_avalanches(self.path, key, result.avalanches)\n")
 STATUS_DONE = '        self._put(STATUS.path, row, DONE, f"status of {key_str(key)}")\n'
@@ -260,6 +265,27 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
         "    rep.fault = None\n",
         ["tests/test_faults.py::test_full_during_checkpoint_on_signal"],
     ),
+    (
+        "worker memory forgets the sites array",
+        "hpcepm/model/memory.py",
+        'Array("sites", "sites (int64)", 8 * N, H)',
+        'Array("sites", "sites (int64)", 0, H)',
+        [f"{MS}::test_memory_estimate_bounds_a_real_engine"],
+    ),
+    (
+        "checkpoint size without the snapshot counts",
+        "hpcepm/model/memory.py",
+        'Array("recorder", "snapshot counts (int32)", 4 * N * snapshots, S)',
+        'Array("recorder", "snapshot counts (int32)", 0, S)',
+        ["tests/test_faults.py::test_checkpoint_size_convention"],
+    ),
+    (
+        "avalanche list at half a record each",
+        "hpcepm/results/sidecar.py",
+        "NPY_HEADER + AVALANCHE_DTYPE.itemsize * avalanche_bound(",
+        "NPY_HEADER + AVALANCHE_DTYPE.itemsize // 2 * avalanche_bound(",
+        ["tests/test_faults.py::test_avalanche_list_convention"],
+    ),
 ]
 
 
@@ -272,15 +298,22 @@ def _ignore(folder: str, names: list[str]) -> set[str]:
 
 
 def copy_tree(dst: Path) -> None:
+    # copy2 keeps the sources' mtimes: restoring a mutated file with its own mtime makes numba's and
+    # Python's caches of it valid again for the next mutant
     shutil.copytree(REPO, dst, ignore=_ignore, dirs_exist_ok=True)
 
 
-def control(tests: list[str]) -> tuple[bool, str]:
-    """The unmutated copy must pass every test the mutants use, or a verdict would mean nothing."""
-    with tempfile.TemporaryDirectory(prefix="hpcepm-mutant-control-") as tmp:
-        copy_tree(Path(tmp))
-        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *tests]
-        r = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True)
+def _pytest(tests: list[str], work: Path, *extra: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra, *tests]
+    return subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+
+
+def control(tests: list[str], work: Path) -> tuple[bool, str]:
+    """The unmutated copy must pass every test the mutants use, or a verdict would mean nothing. It also
+    fills the copy's numba cache, which every mutant outside hpcepm/model/ then reuses (one copy for all, at
+    one path: numba keys its cache files by the source's path and mtime, so a fresh copy per mutant would
+    compile every kernel again, ~1-2 min each)."""
+    r = _pytest(tests, work)
     return r.returncode == 0, r.stdout[-2000:]
 
 
@@ -289,10 +322,12 @@ def run_one(m: tuple[str, str, str, str, list[str]], work: Path) -> str:
     src = (REPO / rel).read_text()
     if src.count(old) != 1:
         return "stale"
-    copy_tree(work)
-    (work / rel).write_text(src.replace(old, new))
-    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests]
-    r = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+    target = work / rel
+    target.write_text(src.replace(old, new))
+    try:
+        r = _pytest(tests, work, "-x")
+    finally:
+        shutil.copy2(REPO / rel, target)
     if r.returncode in (4, 5):
         return f"broken ({r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.returncode})"
     return "caught" if r.returncode != 0 else "SURVIVED"
@@ -302,27 +337,41 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="*", default=None, help="mutant names to run (default all)")
     ap.add_argument("--list", action="store_true")
+    ap.add_argument("--keep", action="store_true", help="keep the scratch copy and print its path")
     a = ap.parse_args(argv)
     chosen = [m for m in MUTANTS if a.only is None or m[0] in a.only]
+    if a.only is not None and len(chosen) < len(set(a.only)):
+        known = {m[0] for m in MUTANTS}
+        print(f"no mutant named {sorted(set(a.only) - known)}; --list shows them", file=sys.stderr)
+        return 2
     if a.list:
         for m in chosen:
             print(f"{m[0]}: {m[1]} -> {' '.join(m[4])}")
         return 0
     tests = sorted({t for m in chosen for t in m[4]})
-    ok, out = control(tests)
-    if not ok:
-        print(f"the unmutated copy fails its tests, no verdict possible:\n{out}")
-        return len(chosen)
-    print(f"control: the unmutated copy passes the {len(tests)} test(s) the mutants use", flush=True)
-    bad = 0
-    for m in chosen:
+    work = Path(tempfile.mkdtemp(prefix="hpcepm-mutants-"))
+    try:
+        copy_tree(work)
         t0 = time.perf_counter()
-        with tempfile.TemporaryDirectory(prefix="hpcepm-mutant-") as tmp:
-            verdict = run_one(m, Path(tmp))
-        bad += verdict != "caught"
-        print(f"{verdict:>9}  {m[0]}  ({m[1]}; {time.perf_counter() - t0:.0f} s)", flush=True)
-    print(f"{len(chosen) - bad} of {len(chosen)} caught")
-    return bad
+        ok, out = control(tests, work)
+        if not ok:
+            print(f"the unmutated copy fails its tests, no verdict possible:\n{out}")
+            return len(chosen)
+        print(f"control: the unmutated copy passes the {len(tests)} test(s) the mutants use "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        bad = 0
+        for m in chosen:
+            t0 = time.perf_counter()
+            verdict = run_one(m, work)
+            bad += verdict != "caught"
+            print(f"{verdict:>9}  {m[0]}  ({m[1]}; {time.perf_counter() - t0:.0f} s)", flush=True)
+        print(f"{len(chosen) - bad} of {len(chosen)} caught")
+        return bad
+    finally:
+        if a.keep:
+            print(f"scratch copy kept: {work}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -77,13 +77,20 @@ def _measure(*args) -> dict:
 def test_memory_estimate_bounds_a_real_engine(dim, L, precision, S, aval):
     """tracemalloc of a real engine (a run, a checkpoint written, the task resumed from it, its result):
     held after the run <= the declared held arrays, every phase's peak <= held + the largest transient
-    (model.memory.worker_bytes), and the bound within 1.6 x of the measured peak."""
+    (model.memory.worker_bytes), and the bound within 1.6 x of the measured peak. Without avalanche
+    records (whose list is declared at its end-of-run bound), the declared arrays without the fixed
+    allowance for small objects (SMALL_BYTES) are the measured held within 6 % + 64 KiB: an array the
+    inventory forgets shows there, where the 1 MiB allowance would hide it in the bounds (measured
+    68.3 / 68.7 B per site at 2D L = 256, 459 / 438 at 3D L = 24)."""
     p = SampleParams(dim=dim, L=L, R=0.3, gamma_max=1.0, dgamma=0.01, precision=precision,
                      snapshots=tuple(0.1 * (i + 1) for i in range(S)), avalanches=aval)
     arrays = mm.worker_arrays(p)
     m = _measure(dim, L, precision, S, int(aval))
     peak = max(m[k] for k in ("setup", "run", "checkpoint", "resume", "result"))
     assert m["held"] <= mm.held_bytes(arrays), (m, mm.held_bytes(arrays))
+    if not aval:
+        listed = mm.held_bytes(arrays) - mm.SMALL_BYTES
+        assert abs(listed - m["held"]) <= 0.06 * m["held"] + 64 * 1024, (listed, m["held"])
     assert peak <= mm.worker_bytes(p) <= 1.6 * peak, (m, mm.worker_bytes(p))
 
 
