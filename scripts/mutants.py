@@ -286,6 +286,13 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
         "NPY_HEADER + AVALANCHE_DTYPE.itemsize // 2 * avalanche_bound(",
         ["tests/test_faults.py::test_avalanche_list_convention"],
     ),
+    (
+        "result files do not rescale the machine",
+        "hpcepm/plan/costmodel.py",
+        "            m = _rescaled(m, mu, rms, other, where)\n",
+        "            m = _rescaled(m, 0.0, rms, other, where)\n",
+        ["tests/test_plan.py::test_calibrate_from_a_real_result_file"],
+    ),
 ]
 
 

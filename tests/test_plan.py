@@ -416,8 +416,11 @@ def test_plan_cli_refuses(argv, msg, capsys, tmp_path):
 
 
 def test_calibrate_from_a_real_result_file(tmp_path):
-    """A real campaign's file: --calibrate adds its points (counts and cpu_s) and fits lam to them, so
-    the model reproduces the file's mean task time at its largest L."""
+    """A real campaign's file: --calibrate adds its points (counts and cpu_s) and rescales lam, tau_T by
+    one factor fitted to them, so that the machine model at the points' own counts is right on average in
+    log, weighted by samples (costmodel.machine_factor): sum n ln(t / m_pred) = 0 over the two largest L.
+    Not each L's own time: how L = 32 and 64 compare depends on the machine and its load (under
+    two pytest workers 45 % off the packaged units' ratio), not on the code."""
     job = tmp_path / "job.yaml"
     job.write_text("""
 name: cal
@@ -447,9 +450,16 @@ ensembles:
 
     model, src = load_model([str(tmp_path / "cal.h5")])
     assert "cal.h5" in src and "fitted to 4 result-file point(s)" in model.machine["2"].source
-    meas = np.mean([p.t for p in pts if p.L == 64])
-    pred = np.mean([model.predict(2, 64, x, 1.0).seconds for x in (0.2, 0.4)])
-    assert abs(pred / meas - 1) < 0.35, (pred, meas)
+    from hpcepm.plan.costmodel import m_pred
+
+    m = model.machine["2"]
+    ln_r = np.array([np.log(p.t / m_pred(m, model.counts_of(p), model.unit_times(2, p.L, p.threads)[0]))
+                     for p in pts])
+    w = np.array([p.n for p in pts], dtype=float)
+    assert abs(np.sum(w * ln_r) / np.sum(w)) < 1e-9, ln_r
+    # the plan's prediction (from the fitted counts) of each point: one factor for all, within 3x each
+    pred = np.array([model.predict(2, p.L, p.x, 1.0).seconds for p in pts])
+    assert np.all(np.abs(np.log(np.array([p.t for p in pts]) / pred)) < np.log(3.0)), (pred, pts)
 
 
 def test_profile_run_reads_the_engines_sparse_events():
