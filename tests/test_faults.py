@@ -86,6 +86,25 @@ def precreate(job_path: Path) -> Path:
     return plan.output
 
 
+OLD_STAMP = b"2000-01-01T00:00:00Z"
+
+
+def _age_updated(path: Path) -> int:
+    """Set the file's `updated` stamp (S20, one-second resolution) to OLD_STAMP in place, so that the next
+    run's stamp is later without waiting a second; its byte offset."""
+    from hpcepm.results.rows import find_updated
+
+    with h5py.File(path, "r") as f:
+        at = find_updated(f, path)
+    assert at is not None, path
+    fd = os.open(path, os.O_WRONLY)
+    try:
+        assert os.pwrite(fd, OLD_STAMP, at) == len(OLD_STAMP)
+    finally:
+        os.close(fd)
+    return at
+
+
 def assert_one_fault(log: str, pattern: str) -> None:
     lines = fh.fault_lines(log)
     assert len(lines) == 1, log
@@ -156,10 +175,10 @@ def test_rows_need_no_space(tmp_path, smoke_ref):
     with fh.tmpfs(tmp_path / "m", "1m") as m:
         out = precreate(job(tmp_path, m / "smoke.h5"))
         size = out.stat().st_size
+        _age_updated(out)
         with h5py.File(out, "r") as f:
             created = f.attrs["updated"]
         fh.fill(m)
-        time.sleep(1.1)  # a later `updated`
         r, _ = run(n, job(tmp_path, m / "smoke.h5"), "--skip-space-check")
         assert r.returncode == EXIT_OK, r.stderr
         assert out.stat().st_size == size and fh.free_bytes(m) == 0
@@ -564,11 +583,9 @@ def test_updated_is_rewritten_in_place(tmp_path, smoke_ref):
 
     out = tmp_path / "out.h5"
     shutil.copyfile(smoke_ref, out)
+    at = _age_updated(out)
     before = out.read_bytes()
-    with h5py.File(out, "r") as f:
-        at = find_updated(f, out)
-    assert at is not None and before[at: at + 20].startswith(b"20")
-    time.sleep(1.1)
+    assert before[at: at + 20] == OLD_STAMP
     r, _ = run(None, job(tmp_path, out))
     assert r.returncode == EXIT_OK, r.stderr
     after = out.read_bytes()

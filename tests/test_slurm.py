@@ -294,10 +294,10 @@ def test_scancelled_shard_rerun_alone_then_merge(cluster, long_ref, tmp_path):
         cluster, mrg, ["job.yaml", "3"], d, [f"--dependency=afterok:{aid}"], env={"HPCEPM_ANALYZE": "0"}
     )
     log1 = d / f"hpcepm-hpcepm-shard-{aid}_1.out"
-    # cancel shard 1 in the middle of its first task (each takes ~3 s): once the file counts its first
-    # attempt, not a fixed time after the file appeared (the engine's start-up varies with the load)
-    wait_for(lambda: task_started(shard_output(output_of(d), 1, 3)), 120, "shard 1 to start a task")
-    time.sleep(0.5)
+    # cancel shard 1 in its first task: as soon as the file counts its first attempt (its stop handlers
+    # are installed by then), not a fixed time after, which a fast machine could spend finishing the task
+    wait_for(lambda: task_started(shard_output(output_of(d), 1, 3)), 120, "shard 1 to start a task",
+             poll=0.05)
     cluster.run(["scancel", f"{aid}_1"])
     recs = {r["ArrayTaskId"]: r for r in wait_done(cluster, aid, timeout=180)}
     assert state(recs["1"]) == "CANCELLED", recs["1"]
