@@ -9,6 +9,11 @@ export OMPI_MCA_rmaps_base_oversubscribe ?= 1
 DEMO_JOB ?= jobs/3d.yaml
 NP ?= 2
 PYTEST_ARGS ?=
+# Test files run on TEST_WORKERS pytest-xdist processes, a whole file on one (its module fixtures, e.g. the
+# SLURM cluster, are made once): half the suite's time is spent waiting (mpirun start-up, slurmctld's
+# 30 s time-limit check, processes stopped at an injected point), which the other worker fills.
+TEST_WORKERS ?= 2
+XDIST := -n $(TEST_WORKERS) --dist loadfile
 
 .PHONY: install test test-fast demo lint bench clean
 
@@ -16,12 +21,12 @@ install:
 	VENV=$(VENV) bash scripts/install.sh
 
 test: install
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(XDIST) $(PYTEST_ARGS)
 
 # Skips the tests marked slow (long physics runs, the SLURM cluster, the 120 s stop grace); signals, checkpoints
 # and kill -9 keep their fast versions (tests/test_campaign_behaviour.py).
 test-fast: install
-	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(XDIST) -m "not slow" $(PYTEST_ARGS)
 
 demo: install
 	PATH=$(CURDIR)/$(BIN):$$PATH mpirun -n $(NP) --bind-to none $(BIN)/hpcepm-campaign $(DEMO_JOB)
