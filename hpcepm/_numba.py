@@ -38,24 +38,33 @@ def _cache_dir() -> str:
 
 # Written into the cache folder once warm_up has compiled every kernel of this model version there, so
 # that a campaign can say why its first minute shows no progress (hpcepm.model.engine.compile_kernels).
+# One stamp per source tree: numba keys its cache files by the source file's path, so a second checkout
+# of the same version (same model_hash, same folder) finds none of the first one's machine code.
 STAMP = ".hpcepm-kernels"
 
 
+def stamp_path() -> Path:
+    """NUMBA_CACHE_DIR / (STAMP + "-" + 8 hex digits of sha256 of this hpcepm/model folder's path)."""
+    tree = hashlib.sha256(str(Path(__file__).resolve().parent / "model").encode()).hexdigest()[:8]
+    return Path(os.environ["NUMBA_CACHE_DIR"]) / f"{STAMP}-{tree}"
+
+
 def kernels_compiled() -> bool:
-    """Whether NUMBA_CACHE_DIR holds this model version's compiled kernels (its stamp names model_hash())."""
+    """Whether NUMBA_CACHE_DIR holds this model version's kernels compiled from this source tree (its
+    stamp_path() names model_hash())."""
     try:
-        return (Path(os.environ["NUMBA_CACHE_DIR"]) / STAMP).read_text().strip() == model_hash()
+        return stamp_path().read_text().strip() == model_hash()
     except (KeyError, OSError):
         return False
 
 
 def mark_compiled() -> None:
     """Write the stamp of kernels_compiled() (temporary file and rename: a reader never sees half of it)."""
-    d = Path(os.environ["NUMBA_CACHE_DIR"])
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / f"{STAMP}.{os.getpid()}"
+    path = stamp_path()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}")
     tmp.write_text(model_hash() + "\n")
-    tmp.replace(d / STAMP)
+    tmp.replace(path)
 
 
 def _wide_vectors() -> None:

@@ -293,6 +293,27 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
         "            m = _rescaled(m, 0.0, rms, other, where)\n",
         ["tests/test_plan.py::test_calibrate_from_a_real_result_file"],
     ),
+    (
+        "a factor 2 on the FFT steps' cost",
+        "hpcepm/plan/costmodel.py",
+        '        "fft_steps": u["fft"] * c["fft_steps"],\n',
+        '        "fft_steps": 2 * u["fft"] * c["fft_steps"],\n',
+        ["tests/test_plan_formula.py::test_predict_is_the_docstring_formula_term_by_term"],
+    ),
+    (
+        "bracketed window loses its R_c-error margin",
+        "hpcepm/plan/windows.py",
+        "        ex = WINDOW_FWHM * pk.fwhm + 2 * (ps.x_c_err if math.isfinite(ps.x_c_err) else 0.0)\n",
+        "        ex = WINDOW_FWHM * pk.fwhm\n",
+        ["tests/test_plan_formula.py::test_bracketed_window_keeps_its_rc_error_margin"],
+    ),
+    (
+        "one kernel stamp for every checkout",
+        "hpcepm/_numba.py",
+        '    return Path(os.environ["NUMBA_CACHE_DIR"]) / f"{STAMP}-{tree}"\n',
+        '    return Path(os.environ["NUMBA_CACHE_DIR"]) / STAMP\n',
+        ["tests/test_warmup.py::test_stamp_is_per_source_tree"],
+    ),
 ]
 
 

@@ -13,16 +13,40 @@ from hpcepm.model import warmup
 
 
 def test_stamp_names_the_model_version(tmp_path, monkeypatch):
-    """kernels_compiled() iff NUMBA_CACHE_DIR holds a stamp naming model_hash(): none, or another version's
-    (a user's own NUMBA_CACHE_DIR survives upgrades), is cold; mark_compiled() makes it warm."""
+    """kernels_compiled() iff NUMBA_CACHE_DIR holds this tree's stamp naming model_hash(): none, or another
+    version's (a user's own NUMBA_CACHE_DIR survives upgrades), is cold; mark_compiled() makes it warm."""
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    stamp = _numba.stamp_path()
+    assert stamp.parent == tmp_path / "cache" and stamp.name.startswith(_numba.STAMP + "-")
     assert not _numba.kernels_compiled()
     _numba.mark_compiled()
     assert _numba.kernels_compiled()
-    assert (tmp_path / "cache" / _numba.STAMP).read_text().strip() == _numba.model_hash()
-    (tmp_path / "cache" / _numba.STAMP).write_text("0123456789abcdef\n")
+    assert stamp.read_text().strip() == _numba.model_hash()
+    stamp.write_text("0123456789abcdef\n")
     assert not _numba.kernels_compiled()
-    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == [_numba.STAMP]  # no temporary left
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == [stamp.name]  # no temporary left
+
+
+def test_stamp_is_per_source_tree(tmp_path, monkeypatch):
+    """stamp_path() = STAMP-<8 hex of sha256(path of hpcepm/model)>: a second checkout of the same version
+    (same model_hash, so the same cache folder, but numba's files keyed by the other sources' path) is cold
+    until its own kernels are compiled, whatever the first checkout stamped."""
+    import hashlib
+    import shutil
+
+    other = tmp_path / "clone"
+    shutil.copytree(Path(_numba.__file__).parent, other / "hpcepm",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    code = ("from hpcepm import _numba; _numba.mark_compiled(); "
+            "print(_numba.stamp_path().name, _numba.model_hash(), _numba.kernels_compiled())")
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(other)},
+                         cwd=other, capture_output=True, text=True, check=True).stdout.split()
+    want = hashlib.sha256(str((other / "hpcepm" / "model").resolve()).encode()).hexdigest()[:8]
+    assert out == [f"{_numba.STAMP}-{want}", _numba.model_hash(), "True"]
+    assert not _numba.kernels_compiled()  # this tree: same version, same folder, its own stamp absent
+    _numba.mark_compiled()
+    assert _numba.kernels_compiled() and len(list((tmp_path / "cache").iterdir())) == 2
 
 
 def test_model_hash_follows_the_model_sources():
@@ -56,7 +80,7 @@ def test_cold_cache_is_said_once_then_stamped(tmp_path):
 
     warmup.compile_kernels()  # this process's cache holds every kernel
     src = Path(os.environ["NUMBA_CACHE_DIR"])
-    shutil.copytree(src, tmp_path / "nb", ignore=shutil.ignore_patterns(_numba.STAMP))
+    shutil.copytree(src, tmp_path / "nb", ignore=shutil.ignore_patterns(_numba.STAMP + "*"))
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "nb")}
     run_cli = str(Path(sys.executable).with_name("hpcepm-run"))
     outs = []
@@ -68,7 +92,7 @@ def test_cold_cache_is_said_once_then_stamped(tmp_path):
         outs.append((r.stderr, out.read_text()))
     assert warmup.COLD in outs[0][0] and "kernels compiled in" in outs[0][0]
     assert warmup.COLD not in outs[1][0]
-    assert (tmp_path / "nb" / _numba.STAMP).read_text().strip() == _numba.model_hash()
+    assert (tmp_path / "nb" / _numba.stamp_path().name).read_text().strip() == _numba.model_hash()
     import json
 
     a, b = (json.loads(o) for _, o in outs)
