@@ -314,6 +314,13 @@ MUTANTS: list[tuple[str, str, str, str, list[str]]] = [
         '    return Path(os.environ["NUMBA_CACHE_DIR"]) / STAMP\n',
         ["tests/test_warmup.py::test_stamp_is_per_source_tree"],
     ),
+    (
+        "a short row write taken as whole",
+        "hpcepm/results/rows.py",
+        "                view, offset = view[n:], offset + n\n",
+        "                view, offset = view[len(view):], offset + n\n",
+        ["tests/test_storage_injected.py::test_short_writes_are_continued"],
+    ),
 ]
 
 
