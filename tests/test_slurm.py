@@ -350,10 +350,16 @@ def test_cluster_stop_cancels_jobs_and_daemons(tmp_path):
         assert job_pid in c.leftover_processes()
     finally:
         c.stop()
-    time.sleep(0.5)
-    for pid in pids:
-        with pytest.raises(ProcessLookupError):
+
+    def gone(pid: int) -> bool:
+        try:
             os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+
+    # stop() returns once it has signalled and reaped its own daemons; the job's sleep is init's to reap
+    wait_for(lambda: all(gone(p) for p in pids), 30, f"processes {pids} to be gone", poll=0.05)
     assert c.leftover_processes() == []
     with pytest.raises(SlurmError, match="already holds a cluster"):
         SlurmCluster(tmp_path / "c").start()
