@@ -20,12 +20,13 @@ import hashlib
 import os
 from pathlib import Path
 
+MODEL_DIR = Path(__file__).resolve().parent / "model"
+
 
 def model_hash() -> str:
     """16 hex digits of sha256 over the names and bytes of hpcepm/model/*.py: the version of the kernels."""
-    here = Path(__file__).resolve().parent / "model"
     h = hashlib.sha256()
-    for p in sorted(here.glob("*.py")):
+    for p in sorted(MODEL_DIR.glob("*.py")):
         h.update(p.name.encode())
         h.update(p.read_bytes())
     return h.hexdigest()[:16]
@@ -45,7 +46,7 @@ STAMP = ".hpcepm-kernels"
 
 def stamp_path() -> Path:
     """NUMBA_CACHE_DIR / (STAMP + "-" + 8 hex digits of sha256 of this hpcepm/model folder's path)."""
-    tree = hashlib.sha256(str(Path(__file__).resolve().parent / "model").encode()).hexdigest()[:8]
+    tree = hashlib.sha256(str(MODEL_DIR).encode()).hexdigest()[:8]
     return Path(os.environ["NUMBA_CACHE_DIR"]) / f"{STAMP}-{tree}"
 
 

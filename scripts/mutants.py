@@ -6,9 +6,10 @@ Each mutant is (name, file, the exact text to replace, its replacement, the test
 working tree without .git, .venv and results, one for all mutants: each mutant changes its file, runs its
 tests, and puts the file back with its mtime, so that the kernels the control compiled stay valid: a mutant
 outside hpcepm/model/ compiles nothing, one inside compiles into a fresh cache (hpcepm/_numba.py names the
-cache after a hash of the model's sources). Its tests
-import the copy's hpcepm (the script runs pytest from the copy, which comes first on sys.path, and the
-campaign tests put it on PYTHONPATH). A mutant is
+cache after a hash of the model's sources; numba keys its files by the source's path and mtime, so a fresh
+copy per mutant would compile every kernel again, ~1-2 min each). Its tests import the copy's hpcepm (the
+script runs pytest from the copy, which comes first on sys.path, and the campaign tests put it on
+PYTHONPATH). A mutant is
 "caught" when its tests fail, "SURVIVED" when they pass (a hole in the suite), "stale" when its text is no
 longer in the file (update the list). Grow the list with every issue: a new convention, a new test.
 Exit code: the number of survivors (stale mutants count too).
@@ -344,10 +345,8 @@ def _pytest(tests: list[str], work: Path, *extra: str) -> subprocess.CompletedPr
 
 
 def control(tests: list[str], work: Path) -> tuple[bool, str]:
-    """The unmutated copy must pass every test the mutants use, or a verdict would mean nothing. It also
-    fills the copy's numba cache, which every mutant outside hpcepm/model/ then reuses (one copy for all, at
-    one path: numba keys its cache files by the source's path and mtime, so a fresh copy per mutant would
-    compile every kernel again, ~1-2 min each)."""
+    """The unmutated copy must pass every test the mutants use, or a verdict would mean nothing; it also
+    fills the copy's numba cache for the mutants (module docstring)."""
     r = _pytest(tests, work)
     return r.returncode == 0, r.stdout[-2000:]
 

@@ -530,6 +530,15 @@ def _wait_pid_file(path: Path, timeout: float) -> int | None:
     return None
 
 
+def pid_gone(pid: int) -> bool:
+    """Whether no process has this pid any more."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
 def _kill_pid(pid: int, timeout: float = 10.0) -> None:
     try:
         os.kill(pid, signal.SIGTERM)
@@ -537,9 +546,7 @@ def _kill_pid(pid: int, timeout: float = 10.0) -> None:
         return
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
+        if pid_gone(pid):
             return
         time.sleep(0.05)
     try:

@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from slurm_cluster import SlurmCluster, SlurmError, ensure_installed
+from slurm_cluster import SlurmCluster, SlurmError, ensure_installed, pid_gone
 
 from hpcepm.cli.common import EXIT_INTERRUPTED
 from hpcepm.job.tasks import shard_output
@@ -350,16 +350,8 @@ def test_cluster_stop_cancels_jobs_and_daemons(tmp_path):
         assert job_pid in c.leftover_processes()
     finally:
         c.stop()
-
-    def gone(pid: int) -> bool:
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return True
-        return False
-
     # stop() returns once it has signalled and reaped its own daemons; the job's sleep is init's to reap
-    wait_for(lambda: all(gone(p) for p in pids), 30, f"processes {pids} to be gone", poll=0.05)
+    wait_for(lambda: all(pid_gone(p) for p in pids), 30, f"processes {pids} to be gone", poll=0.05)
     assert c.leftover_processes() == []
     with pytest.raises(SlurmError, match="already holds a cluster"):
         SlurmCluster(tmp_path / "c").start()
