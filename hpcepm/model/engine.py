@@ -59,6 +59,8 @@ import numpy as np
 
 from . import precisions, stops, variants
 from .avalanche import _DONE, AvalancheAt, Draws, SparseSteps, _sparse_steps, avalanche_increments
+from .lazy import chooses_lazy, lazy_refusal
+from .lazyfield import LazyField
 from .memory import draw_block
 from .observables import Recorder, field_mean, invariant_line_means
 from .propagator import Propagator
@@ -76,8 +78,22 @@ from .workers import use_threads
 # 2: precision; params without threads; draw blocks of any size. 3: the sparse_events counter (an older
 # state resumes with it -1, unknown: observables.Recorder.set_state). Reads 1 and 2 as well.
 STATE_VERSION = 3
+EAGER, LAZY = "eager", "lazy"  # the engine's paths (choose_path)
 READS_STATE_VERSIONS = (1, 2, 3)
 POLL_S = 0.2  # should_stop is polled at most this often
+
+
+def choose_path(params: SampleParams, path: str | None = None) -> str:
+    """The engine path of a sample: `path` when given ('eager' or 'lazy', ValueError if the lazy path
+    cannot run it), else lazy where lazy.chooses_lazy says so (a pure function of dim, L, precision)."""
+    if path is None:
+        return LAZY if chooses_lazy(params.dim, params.L, params.precision) else EAGER
+    if path not in (EAGER, LAZY):
+        raise ValueError(f"path must be {EAGER!r} or {LAZY!r}, got {path!r}")
+    why = lazy_refusal(params.dim, params.L, params.precision) if path == LAZY else ""
+    if why:
+        raise ValueError(f"path 'lazy': {why}")
+    return path
 
 
 class Simulation:
@@ -94,8 +110,9 @@ class Simulation:
     """
 
     def __init__(self, params: SampleParams, seed: np.random.SeedSequence | int,
-                 state: tuple[np.ndarray, np.ndarray] | None = None, switch: int | None = None) -> None:
-        self._setup(params, switch)
+                 state: tuple[np.ndarray, np.ndarray] | None = None, switch: int | None = None,
+                 path: str | None = None, lazy_options: dict | None = None) -> None:
+        self._setup(params, switch, path)
         rng_init, rng_eta, rng_th = task_streams(seed)
         self._eta = DrawBuffer(rng_eta, "exponential", self._block)
         self._z = DrawBuffer(rng_th, "normal", self._block if self._random_th else 0)
@@ -123,15 +140,18 @@ class Simulation:
         self._mean0 = field_mean(self.s)
         self._lines0 = invariant_line_means(self.s, params.dim, params.L)
         self._uniform_thresholds()
+        self._start_lazy(lazy_options)
         self._wall = 0.0
         self._cpu = 0.0
         self.done = False
         self._gamma_stop = math.nan
 
-    def _setup(self, params: SampleParams, switch: int | None) -> None:
+    def _setup(self, params: SampleParams, switch: int | None, path: str | None = None) -> None:
         if not isinstance(params, SampleParams):
             raise ValueError(f"params must be a SampleParams, got {type(params).__name__}")
         self.params = params
+        self.path = choose_path(params, path)
+        self._lazy: LazyField | None = None
         self.prop = Propagator((params.dim, params.L), params.threads, switch, precision=params.precision)
         N = params.N
         self._N = N
@@ -157,9 +177,22 @@ class Simulation:
         self.prop.uniform_threshold = float(th[0]) if same else 0.0
         self._ctx_w = wire(self.prop.sparse_context())
 
+    def _start_lazy(self, options: dict | None) -> None:
+        """The lazy path's state (lazyfield.py) on the current s, th; options: LazyField's keywords
+        (tests and benchmarks: period, block, debug, bound_scale)."""
+        if self.path == LAZY:
+            self._lazy = LazyField(self.prop, self.s, self.th, self._random_th, **(options or {}))
+        elif options:
+            raise ValueError("lazy_options need path='lazy'")
+
     @property
     def gamma(self) -> float:
         return self._reached
+
+    @property
+    def lazy(self) -> LazyField | None:
+        """The lazy path's state (None on the eager path): its stats count flushes and syncs."""
+        return self._lazy
 
     # ---- one avalanche -----------------------------------------------------------------------------------
     def _renew_thresholds(self, k: int) -> None:
@@ -195,6 +228,12 @@ class Simulation:
         if self._random_th:
             self._renew_thresholds(k)
         self._distinct += self.rec.yields(sites, k)
+        if self._lazy is not None:  # counted as the eager path would (same counters on both paths)
+            if k > self.prop.k_star:
+                self.rec.counters["fft_steps"] += 1
+            else:
+                self._count_sparse(1, k)
+            return self._lazy.step(sites, d, k, th, gamma, sites), x
         if k > self.prop.k_star:
             self.rec.counters["fft_steps"] += 1
             t0 = time.perf_counter()
@@ -236,7 +275,7 @@ class Simulation:
         self._distinct = 0
         dsum = 0.0
         while True:
-            if self.fast:
+            if self.fast and self._lazy is None:
                 at = AvalancheAt(rec.aval_id, k, first, eta.pos, z.pos, rec.nmax, steps, dsum,
                                  self.prop.k_star, self._limit)
                 r = SparseSteps._make(_sparse_steps(self.s, self.th, gamma, self._sites, self._d, self._ctx_w,
@@ -287,9 +326,9 @@ class Simulation:
             while not self.done:
                 i, x = self._next_trigger()
                 g_next = self._gload + x
-                rec.record_before(g_next, self.s)
+                rec.record_before(g_next, self.s, self._mean_of)
                 if g_next > p.gamma_max:
-                    rec.record_before(math.inf, self.s)
+                    rec.record_before(math.inf, self.s, self._mean_of)
                     self.done = True
                     self._reached = p.gamma_max
                     self._gamma_stop = p.gamma_max
@@ -319,11 +358,18 @@ class Simulation:
 
     def _next_trigger(self) -> tuple[int, float]:
         """(i*, margin): from the last scan's row minima when they describe this state (bitwise the same
-        as a fresh pass, which runs after a restart)."""
+        as a fresh pass, which runs after a restart); on the lazy path from its blocks (lazyfield.py)."""
+        if self._lazy is not None:
+            return self._lazy.next_trigger(self.th, self._gload)
         if self._rmin_ok:
             return self.prop.trigger_after_scan(self.s, self.th, self._gload)
         self._rmin_ok = True
         return self.prop.next_trigger(self.s, self.th, self._gload)
+
+    @property
+    def _mean_of(self) -> Callable[[], float] | None:
+        """How the recorder gets mean(s) (None: from s itself; lazy: without syncing the field)."""
+        return None if self._lazy is None else self._lazy.mean
 
     # ---- results -----------------------------------------------------------------------------------------
     @property
@@ -342,6 +388,8 @@ class Simulation:
 
         if not self.done:
             raise RuntimeError("result() needs a finished run: call advance() until done")
+        if self._lazy is not None:  # s exact everywhere (residuals, extras): the run is over
+            self._lazy.flush(None, self._gload, None)
         p, rec = self.params, self.rec
         r_mean, r_lines = self.residuals()
         shape = (p.L,) * p.dim
@@ -395,7 +443,10 @@ class Simulation:
             "z_buf": self._z.buf.copy(),
             "z_pos": np.array(self._z.pos),
             "z_rng": _bitgen_get(self._z.rng),
+            "path": np.array(self.path),
         }
+        if self._lazy is not None:
+            st.update(self._lazy.get_state())
         st.update(self.rec.get_state())
         return st
 
@@ -417,7 +468,8 @@ class Simulation:
                              f"{bytes(_params_bytes(params)).decode()}")
         self = cls.__new__(cls)
         try:
-            self._setup(params, int(np.asarray(state["fft_switch"])))
+            path = str(np.asarray(state["path"])) if "path" in state else EAGER
+            self._setup(params, int(np.asarray(state["fft_switch"])), path)
             N = params.N
             self.s = _exact(state, "s", (N,), self.prop.dtype)
             self.th = _exact(state, "th", (N,), self.prop.dtype)
@@ -440,6 +492,9 @@ class Simulation:
             self._z.buf, self._z.pos = _block_state(state, "z")
             _bitgen_set(rng_th, state["z_rng"])
             self.rec.set_state(state)
+            self._start_lazy(None)
+            if self._lazy is not None:
+                self._lazy.set_state(state)
         except KeyError as e:
             raise ValueError(f"state lacks entry {e.args[0]!r}") from None
         return self

@@ -50,6 +50,7 @@ Invariants at the end (sample.Result):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numba
@@ -176,12 +177,13 @@ class Recorder:
         -1 before the first AQS step."""
         return -1 if math.isnan(self.dn_max) else int(round(self.dn_max * self.per_line))
 
-    def record_before(self, g_next: float, s: np.ndarray) -> None:
+    def record_before(self, g_next: float, s: np.ndarray, mean_of: Callable[[], float] | None = None) -> None:
         """Record every grid point and snapshot at a strain < g_next: the next trigger happens at g_next,
-        so their values are final. `s` is the offset-free field (sigma = s + gamma)."""
+        so their values are final. `s` is the offset-free field (sigma = s + gamma); mean_of, when given,
+        returns its mean instead of field_mean(s) (the lazy path, whose s is not exact everywhere)."""
         k = self.kgrid
         if k < self.grid.size and self.grid[k] < g_next:
-            mean = field_mean(s)
+            mean = field_mean(s) if mean_of is None else mean_of()
             n = self.n
             while k < self.grid.size and self.grid[k] < g_next:
                 self.sig_grid[k] = mean + self.grid[k]

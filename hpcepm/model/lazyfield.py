@@ -1,0 +1,235 @@
+"""The lazy path's state and its three operations for the engine (the loops and the invariant: lazy.py).
+
+    LazyField(prop, s, th, random_th, period=None, block=None, debug=False)
+    step(sites, d, k, th, gamma, unstable) -> nu    s += G * d (deferred), the next unstable set in flat order
+    next_trigger(th, gamma) -> (i, margin)          the eager definition, from the blocks that can hold it
+    mean() -> float                                 mean of the exact field: mean at the last flush - sum d / N
+    flush(th, gamma, ...)                           every block exact (also at the end of a run)
+
+`s` is the engine's own array: block b of it is the field after events 0 .. eb_b - 1 (exact for the
+synced blocks, in particular for every site a step yields). The state (get_state / set_state) is part of
+the engine's saved state, so a resume continues bitwise.
+
+debug=True keeps an eager copy of the field (the sparse path's adds on every event) and checks after
+every step and trigger that the unstable set and the trigger are the eager copy's, and that every
+deferred site has moved by no more than its block's bounds (LazyBoundViolation otherwise); tests use it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import lazy
+from .kernel import make_kernel
+from .observables import field_mean
+
+
+class LazyBoundViolation(AssertionError):
+    """The debug mode found a deferred site outside its block's certified bounds, or a step or trigger
+    that differs from the eager copy's."""
+
+
+class LazyField:
+    _STATE = ("sf", "ev_site", "ev_d", "eb", "up", "dn", "umin", "lmin", "smax")
+    _SCALARS = ("E", "Ef", "thmax", "mean_f", "pend_dsum")
+
+    def __init__(self, prop, s: np.ndarray, th: np.ndarray, random_th: bool, period: int | None = None,
+                 block: int | None = None, debug: bool = False, bound_scale: float = 1.0) -> None:
+        dim, L = prop.dim, prop.L
+        why = lazy.lazy_refusal(dim, L, prop.precision)
+        if why:
+            raise ValueError(f"lazy path: {why}")
+        self.prop = prop
+        self.s = s
+        self.N = N = prop.N
+        self.B = block if block is not None else lazy.BLOCK_SIDE[dim]
+        self.geo = lazy.geometry(dim, L, self.B)
+        self.NB = N // (self.B ** dim)
+        self.sites_per_block = self.B ** dim
+        self.period = period if period is not None else max(1, N // lazy.PERIOD_DIV)
+        self.random_th = bool(random_th)
+        self.g = make_kernel(dim, L).g.reshape(-1)
+        tp, tm = lazy.bound_tables(self.g, self.geo)
+        if bound_scale != 1.0:  # tests plant a wrong bound with it
+            tp, tm = tp * bound_scale, tm * bound_scale
+        self.TP, self.TM = tp, tm
+        self.sf = s.copy()
+        cap = max(64, 2 * self.period)
+        self.ev_site = np.zeros(cap, dtype=np.int64)
+        self.ev_d = np.zeros(cap)
+        self.eb = np.zeros(self.NB, dtype=np.int64)
+        self.up = np.zeros(self.NB)
+        self.dn = np.zeros(self.NB)
+        self.umin = np.zeros(self.NB)
+        self.lmin = np.zeros(self.NB)
+        self.smax = np.zeros(self.NB)
+        self.fail = np.zeros(self.NB, dtype=np.int64)
+        self.E = 0
+        self.Ef = 0
+        self.thmax = float(th.max())
+        self.mean_f = field_mean(s)
+        self.pend_dsum = 0.0
+        self.stats = dict.fromkeys(("steps", "flushes", "synced_blocks", "trigger_synced", "triggers"), 0)
+        self.debug = bool(debug)
+        self.eager = s.copy() if debug else None
+        self._tu = prop.uniform_threshold
+        lazy.all_stats(s, th, self._tu, self.geo, self.umin, self.lmin, self.smax, self.up, self.dn,
+                       self.eb, 0)
+
+    # ---- the engine's operations ---------------------------------------------------------------------
+    def step(self, sites: np.ndarray, d: np.ndarray, k: int, th: np.ndarray, gamma: float,
+             unstable: np.ndarray) -> int:
+        """s += G * d[:k] at sites[:k] (deferred where certified), then the unstable sites of the new
+        state into unstable[:nu] in increasing flat order (the eager scan's set); returns nu. The sites'
+        blocks must be exact (they are: the last step's or trigger's syncs, or a flush, found them), and
+        th already holds the sites' new thresholds. `unstable` may be `sites`."""
+        self._tu = self.prop.uniform_threshold
+        self.stats["steps"] += 1
+        if self.random_th:
+            lazy.fold_thresholds(self.s, th, sites, k, self.geo, self.umin, self.lmin)
+            self.thmax = max(self.thmax, float(th[sites[:k]].max()))
+        if self.debug:
+            self.prop.apply_sparse(self.eager, sites, d, k)
+        lo = self.E - self.Ef
+        self._append(sites, d, k)
+        hi = self.E - self.Ef
+        N, NB = self.N, self.NB
+        if hi > self.period or lazy.BOUND_COST * k * NB > lazy.FLUSH_COST * N:
+            return self.flush(th, gamma, unstable)
+        lazy.add_bounds(self.ev_site, self.ev_d, lo, hi, self.geo, self.TP, self.TM, self.up, self.dn)
+        nf, pend = lazy.failing_blocks(self.umin, self.lmin, self.smax, self.up, self.dn, self.eb, self.E,
+                                       gamma, self.thmax, self.fail)
+        if lazy.SYNC_COST * pend * self.sites_per_block > lazy.FLUSH_COST * N:
+            return self.flush(th, gamma, unstable)
+        nu = lazy.sync_blocks(self.s, th, self._tu, self.g, self.geo, self.ev_site, self.ev_d, self.Ef,
+                              self.E, self.eb, self.fail, nf, self.umin, self.lmin, self.smax, self.up,
+                              self.dn, gamma, unstable, 0, True)
+        unstable[:nu].sort()
+        self.stats["synced_blocks"] += nf
+        if self.debug:
+            self._check(th, gamma, unstable, nu, self.fail[:nf])
+        return nu
+
+    def next_trigger(self, th: np.ndarray, gamma: float) -> tuple[int, float]:
+        """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties."""
+        self._tu = self.prop.uniform_threshold
+        cand = self.fail
+        i, x, synced = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self.ev_site, self.ev_d,
+                                    self.Ef, self.E, self.eb, self.umin, self.lmin, self.smax, self.up,
+                                    self.dn, gamma, self.thmax, cand)
+        self.stats["triggers"] += 1
+        self.stats["trigger_synced"] += synced
+        if self.debug:
+            m = th - (self.eager + gamma)
+            ie = int(np.argmin(m))
+            if ie != i or abs(m[ie] - x) > 1e-12:
+                raise LazyBoundViolation(f"trigger {i} (margin {x!r}) != the eager copy's {ie} ({m[ie]!r})")
+            self._check_bounds(gamma, np.flatnonzero(self.eb != self.E))
+        return int(i), float(x)
+
+    def flush(self, th: np.ndarray | None, gamma: float, unstable: np.ndarray | None) -> int:
+        """Every pending event onto sf by one FFT, s = sf, every block exact; with th, the scan's
+        unstable sites into unstable[:nu] (flat order). Returns nu (0 without th)."""
+        n = self.E - self.Ef
+        prop = self.prop
+        if n:
+            if th is None:
+                prop.apply_fft(self.sf, self.ev_site, self.ev_d, n)
+            else:
+                nu = prop.apply_fft(self.sf, self.ev_site, self.ev_d, n, th, gamma, unstable)
+        if th is not None and not n:
+            nu = prop.scan(self.sf, th, gamma, unstable)
+        self.s[:] = self.sf
+        self.Ef = self.E
+        self.mean_f = field_mean(self.sf)
+        self.pend_dsum = 0.0
+        self.stats["flushes"] += 1
+        if th is not None:
+            lazy.all_stats(self.s, th, self._tu, self.geo, self.umin, self.lmin, self.smax, self.up,
+                           self.dn, self.eb, self.E)
+            if self.debug:
+                self._check(th, gamma, unstable, nu, np.arange(self.NB))
+            return nu
+        self.eb[:] = self.E
+        self.up[:] = 0.0
+        self.dn[:] = 0.0
+        return 0
+
+    def mean(self) -> float:
+        """mean(s) of the exact field: the mean at the last flush minus (sum of the pending d) / N
+        (sum_r G(r) = -1)."""
+        return self.mean_f - self.pend_dsum / self.N
+
+    # ---- internals ------------------------------------------------------------------------------------
+    def _append(self, sites: np.ndarray, d: np.ndarray, k: int) -> None:
+        lo = self.E - self.Ef
+        if lo + k > self.ev_site.size:
+            cap = max(2 * self.ev_site.size, lo + k)
+            self.ev_site = np.concatenate([self.ev_site[:lo], np.zeros(cap - lo, dtype=np.int64)])
+            self.ev_d = np.concatenate([self.ev_d[:lo], np.zeros(cap - lo)])
+        self.ev_site[lo:lo + k] = sites[:k]
+        self.ev_d[lo:lo + k] = d[:k]
+        self.pend_dsum += float(np.sum(d[:k]))
+        self.E += k
+
+    def _block_of(self, j: np.ndarray) -> np.ndarray:
+        n0, n1, n2, b0, b1, b2, m0, m1, m2 = self.geo
+        x2, x1, x0 = j % n2, (j // n2) % n1, j // (n1 * n2)
+        return ((x0 // b0) * m1 + x1 // b1) * m2 + x2 // b2
+
+    def _check(self, th, gamma, unstable, nu, synced) -> None:
+        ue = np.flatnonzero(np.abs(self.eager + gamma) > th)
+        if not np.array_equal(ue, unstable[:nu]):
+            raise LazyBoundViolation(f"unstable set {unstable[:nu][:8]}... ({nu}) != the eager copy's "
+                                     f"{ue[:8]}... ({ue.size})")
+        deferred = np.setdiff1d(np.arange(self.NB), synced)
+        self._check_bounds(gamma, deferred)
+
+    def _check_bounds(self, gamma, deferred) -> None:
+        """Every site of a deferred block moved by at most its block's bounds since its sync."""
+        if not deferred.size:
+            return
+        blk = self._block_of(np.arange(self.N))
+        sel = np.isin(blk, deferred)
+        move = self.eager[sel] - self.s[sel]
+        b = blk[sel]
+        tol = 1e-12
+        over = (move > self.up[b] + tol) | (-move > self.dn[b] + tol)
+        if np.any(over):
+            j = np.flatnonzero(sel)[np.flatnonzero(over)[0]]
+            bj = self._block_of(np.array([j]))[0]
+            raise LazyBoundViolation(f"site {j} of deferred block {bj} moved {self.eager[j] - self.s[j]!r}, "
+                                     f"bounds +{self.up[bj]!r} / -{self.dn[bj]!r}")
+
+    # ---- saved state ----------------------------------------------------------------------------------
+    def get_state(self) -> dict[str, np.ndarray]:
+        n = self.E - self.Ef
+        st = {f"lazy_{a}": getattr(self, a).copy() for a in self._STATE}
+        st["lazy_ev_site"] = self.ev_site[:n].copy()
+        st["lazy_ev_d"] = self.ev_d[:n].copy()
+        st.update({f"lazy_{a}": np.array(getattr(self, a)) for a in self._SCALARS})
+        return st
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        for a in self._SCALARS:
+            v = np.asarray(state[f"lazy_{a}"])
+            setattr(self, a, int(v) if v.dtype.kind == "i" else float(v))
+        n = self.E - self.Ef
+        for a in ("sf", "eb", "up", "dn", "umin", "lmin", "smax"):
+            cur = getattr(self, a)
+            v = np.asarray(state[f"lazy_{a}"])
+            if v.shape != cur.shape or v.dtype != cur.dtype:
+                raise ValueError(f"state entry lazy_{a} has shape {v.shape} / {v.dtype}, expected "
+                                 f"{cur.shape} / {cur.dtype}")
+            cur[...] = v
+        sites = np.asarray(state["lazy_ev_site"])
+        d = np.asarray(state["lazy_ev_d"])
+        if sites.shape != (n,) or d.shape != (n,):
+            raise ValueError(f"state entries lazy_ev_site / lazy_ev_d must hold {n} pending events")
+        cap = max(self.ev_site.size, n)
+        self.ev_site = np.zeros(cap, dtype=np.int64)
+        self.ev_d = np.zeros(cap)
+        self.ev_site[:n] = sites
+        self.ev_d[:n] = d
+        if self.eager is not None:
+            raise ValueError("debug mode cannot resume a saved state (its eager copy is not saved)")
