@@ -299,7 +299,8 @@ def fold_thresholds(s, th, sites, k, geo, umin, lmin):
 @numba.njit(cache=True, nogil=True)
 def trigger(s, th, tu, g, geo, ev_site, ev_d, Ef, E, eb, umin, lmin, smax, up, dn, gamma, thmax, cand):
     """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties, syncing only the
-    blocks that can hold it (module docstring); returns (i*, its margin, the blocks synced)."""
+    blocks that can hold it (module docstring); returns (i*, its margin, the blocks synced, the sum of
+    their pending events)."""
     NB = umin.size
     best = np.inf
     b1 = 0
@@ -311,7 +312,9 @@ def trigger(s, th, tu, g, geo, ev_site, ev_d, Ef, E, eb, umin, lmin, smax, up, d
     dummy = np.zeros(1, dtype=np.int64)
     cand[0] = b1
     synced = 0
+    pend = 0
     if eb[b1] != E:
+        pend += E - eb[b1]
         sync_blocks(s, th, tu, g, geo, ev_site, ev_d, Ef, E, eb, cand, 1, umin, lmin, smax, up, dn,
                     gamma, dummy, 0, False)
         synced += 1
@@ -327,6 +330,7 @@ def trigger(s, th, tu, g, geo, ev_site, ev_d, Ef, E, eb, umin, lmin, smax, up, d
     need = 0
     for i in range(nc):
         if eb[cand[i]] != E:
+            pend += E - eb[cand[i]]
             cand[need] = cand[i]
             need += 1
     # the exact ones among the candidates are scanned below without a sync
@@ -343,4 +347,4 @@ def trigger(s, th, tu, g, geo, ev_site, ev_d, Ef, E, eb, umin, lmin, smax, up, d
             if mm < bm or (mm == bm and mj < bi):
                 bm = mm
                 bi = mj
-    return bi, bm, synced
+    return bi, bm, synced, pend

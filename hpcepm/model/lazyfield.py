@@ -31,7 +31,7 @@ class LazyBoundViolation(AssertionError):
 
 class LazyField:
     _STATE = ("sf", "ev_site", "ev_d", "eb", "up", "dn", "umin", "lmin", "smax")
-    _SCALARS = ("E", "Ef", "thmax", "mean_f", "pend_dsum")
+    _SCALARS = ("E", "Ef", "thmax", "mean_f", "pend_dsum", "work")
 
     def __init__(self, prop, s: np.ndarray, th: np.ndarray, random_th: bool, period: int | None = None,
                  block: int | None = None, debug: bool = False, bound_scale: float = 1.0) -> None:
@@ -69,7 +69,9 @@ class LazyField:
         self.thmax = float(th.max())
         self.mean_f = field_mean(s)
         self.pend_dsum = 0.0
-        self.stats = dict.fromkeys(("steps", "flushes", "synced_blocks", "trigger_synced", "triggers"), 0)
+        self.work = 0  # site adds of the syncs since the last flush (the flush rule)
+        self.stats = dict.fromkeys(("steps", "flushes", "synced_blocks", "sync_events", "trigger_synced",
+                                    "trigger_sync_events", "triggers"), 0)
         self.debug = bool(debug)
         self.eager = s.copy() if debug else None
         self._tu = prop.uniform_threshold
@@ -99,8 +101,10 @@ class LazyField:
         lazy.add_bounds(self.ev_site, self.ev_d, lo, hi, self.geo, self.TP, self.TM, self.up, self.dn)
         nf, pend = lazy.failing_blocks(self.umin, self.lmin, self.smax, self.up, self.dn, self.eb, self.E,
                                        gamma, self.thmax, self.fail)
-        if lazy.SYNC_COST * pend * self.sites_per_block > lazy.FLUSH_COST * N:
+        self.work += pend * self.sites_per_block
+        if lazy.SYNC_COST * self.work > lazy.FLUSH_COST * N:  # the syncs since the last flush cost one
             return self.flush(th, gamma, unstable)
+        self.stats["sync_events"] += pend
         nu = lazy.sync_blocks(self.s, th, self._tu, self.g, self.geo, self.ev_site, self.ev_d, self.Ef,
                               self.E, self.eb, self.fail, nf, self.umin, self.lmin, self.smax, self.up,
                               self.dn, gamma, unstable, 0, True)
@@ -114,11 +118,13 @@ class LazyField:
         """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties."""
         self._tu = self.prop.uniform_threshold
         cand = self.fail
-        i, x, synced = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self.ev_site, self.ev_d,
+        i, x, synced, pend = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self.ev_site, self.ev_d,
                                     self.Ef, self.E, self.eb, self.umin, self.lmin, self.smax, self.up,
                                     self.dn, gamma, self.thmax, cand)
         self.stats["triggers"] += 1
         self.stats["trigger_synced"] += synced
+        self.stats["trigger_sync_events"] += pend
+        self.work += pend * self.sites_per_block
         if self.debug:
             m = th - (self.eager + gamma)
             ie = int(np.argmin(m))
@@ -143,6 +149,7 @@ class LazyField:
         self.Ef = self.E
         self.mean_f = field_mean(self.sf)
         self.pend_dsum = 0.0
+        self.work = 0
         self.stats["flushes"] += 1
         if th is not None:
             lazy.all_stats(self.s, th, self._tu, self.geo, self.umin, self.lmin, self.smax, self.up,
