@@ -1,34 +1,44 @@
-"""The lazy path: an exact AQS step that touches only the blocks whose stability it can change
-(issue 25; the measurement behind it: docs/LAZY.md; the invariant: docs/MODEL.md, "The lazy path").
+"""The lazy path: an exact AQS step that touches only the rows whose stability it can change
+(issue 25; the measurement behind it: docs/LAZY.md; the invariant also in docs/MODEL.md, "The lazy path").
 
 The lattice (n0, n1, n2) = (1, L, L) in 2D, (L, L, L) in 3D is cut into blocks of (b0, b1, b2) sites
-((1, B, B), (B, B, B)); block q = (q0, q1, q2) holds the sites q_a b_a .. q_a b_a + b_a - 1. The events
-(site x_e, increment d_e) since the last flush are kept in order, e = Ef .. E - 1. Per block:
+((1, B, B), (B, B, B)); block q = (q0, q1, q2) holds the sites q_a b_a .. q_a b_a + b_a - 1, and each
+block is cut into its b0 b1 segments of one row (b2 contiguous sites; segment r holds the flat indices
+r b2 .. r b2 + b2 - 1): the bounds live on the blocks, the syncs on the segments. The events (site x_e,
+increment d_e) since the last flush are kept in order, e = Ef .. E - 1. Per block b, since the last flush:
 
-    eb_b          events synced into the block: s_j (j in b) = the field after events 0 .. eb_b - 1
-    umin_b        min_{j in b} (th_j - s_j),  lmin_b = min (th_j + s_j),  smax_b = max |s_j|   (at sync)
-    up_b, dn_b    bounds of the rise and fall of any s_j of b over the events eb_b .. E - 1:
-                  up_b = sum_e |d_e| T_{+sign d_e}(b, x_e),  dn_b = sum_e |d_e| T_{-sign d_e}(b, x_e)
-                  T_{+-}(b, x) = max_{j in b} max(+-G(j - x), 0)   (bound_tables: a box maximum of G+-)
+    U_b = sum_e |d_e| T_{+sign d_e}(b, x_e),   D_b = sum_e |d_e| T_{-sign d_e}(b, x_e)
+    T_{+-}(b, x) = max_{j in b} max(+-G(j - x), 0)       (bound_tables: a box maximum of G+ and G-)
 
-Invariant (exactness): a block that is not synced holds no unstable site and no site of smaller margin
-than its lower bound, because for every j in b
+so that any s_j of b rises by at most U_b(E) - U_b(e) and falls by at most D_b(E) - D_b(e) over the
+events e .. E - 1. Per segment r (of block b), at its last sync:
 
-    th_j - (s_j + gamma) >= umin_b - up_b - slack_b - gamma,   th_j + (s_j + gamma) >= lmin_b - dn_b - slack_b + gamma
-    slack_b = 4 u (E - eb_b + 4) (smax_b + thmax + |gamma| + up_b + dn_b),   u = 2^-53
+    eb_r            events synced into it: s_j (j in r) = the field after events 0 .. eb_r - 1
+    umin_r          min_{j in r} (th_j - s_j),  lmin_r = min (th_j + s_j),  smax_r = max |s_j|
+    bu_r, bd_r      U_b and D_b then
 
-where slack_b covers the rounding of the deferred sum (E - eb_b terms), of the bounds' own sums and of
-the comparison (thmax: the largest threshold so far). A step therefore finds every unstable site by
-syncing (adding the pending events, then scanning) only the blocks that fail one of the two tests, and the
-next trigger (the smallest margin, first flat index on ties) among the blocks whose lower bound is at or
-below the exact minimum of the block with the smallest lower bound.
+Invariant (exactness): for every j of segment r, at strain gamma,
+
+    th_j - (s_j + gamma) >= umin_r - (U_b - bu_r) - slack_b - gamma
+    th_j + (s_j + gamma) >= lmin_r - (D_b - bd_r) - slack_b + gamma
+    slack_b = 4 u (E - Ef + 4) (smax_b + thmax + |gamma| + U_b + D_b),   u = 2^-53
+
+where slack_b covers the rounding of the deferred sum (at most E - Ef terms), of the bounds' sums and
+differences and of the comparison (smax_b: the largest smax_r of the block, thmax the largest threshold
+so far). A block keeps keyU_b = min_r (umin_r + bu_r) and keyD_b = min_r (lmin_r + bd_r), so that one
+test per block (keyU_b - U_b - 2 slack_b - gamma > 0 and keyD_b - D_b - 2 slack_b + gamma > 0) certifies
+all its segments; only the segments of a block that fails it are tested. A step therefore finds every
+unstable site by syncing (adding the pending events, then scanning) only the segments that fail their
+test, and the next trigger (the smallest margin, first flat index on ties) among the segments whose lower
+bound is at or below the exact minimum of the segment with the smallest lower bound.
 
 A sync adds the pending events to each site in event order with the eager sparse path's own operation
 (s_j += d_e G(j - x_e), sparse._add): without flushes the field is bitwise the eager sparse-only one. A
 flush (one FFT of every pending event onto the field at the last flush, sf, then s = sf: no event is
-counted twice) makes every block exact; it runs every `period` events and whenever a step's bound
-updates or syncs would cost more than it (the cost weights below: fixed, so the path's decisions, hence
-its bits, are a function of the state alone, never of timing or of the thread count).
+counted twice) makes every segment exact and restarts U, D at 0; it runs every `period` events, when a
+step's bound updates would cost more than it, and when the syncs since the last one have cost one (the
+cost weights below are fixed, so the path's decisions, hence its bits, are a function of the state
+alone, never of timing or of the thread count).
 """
 
 from __future__ import annotations
@@ -116,14 +126,36 @@ def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
 # ---- numba loops ---------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True, nogil=True)
-def _slack(E, eb, smax, thmax, gamma, up, dn):
-    return _U4 * (E - eb + 4.0) * (smax + thmax + abs(gamma) + up + dn)
+@numba.njit(cache=True, nogil=True, inline="always")
+def _slack(E, Ef, smax, thmax, gamma, U, D):
+    return _U4 * (E - Ef + 4.0) * (smax + thmax + abs(gamma) + U + D)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _block_of_segment(geo, r):
+    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
+    row = r // m2
+    q2 = r - row * m2
+    i0 = row // n1
+    i1 = row - i0 * n1
+    return ((i0 // b0) * m1 + i1 // b1) * m2 + q2
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _segment(geo, b, a):
+    """The a-th segment (a < b0 b1) of block b."""
+    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
+    q0 = b // (m1 * m2)
+    q1 = (b // m2) % m1
+    q2 = b % m2
+    a0 = a // b1
+    a1 = a - a0 * b1
+    return ((q0 * b0 + a0) * n1 + q1 * b1 + a1) * m2 + q2
 
 
 @numba.njit(cache=True, nogil=True)
-def add_bounds(ev_site, ev_d, e_lo, e_hi, geo, TP, TM, up, dn):
-    """up, dn of every block += the bounds of the events e_lo .. e_hi - 1 (module docstring)."""
+def add_bounds(ev_site, ev_d, e_lo, e_hi, geo, TP, TM, U, D):
+    """U, D of every block += the bounds of the events e_lo .. e_hi - 1 (module docstring)."""
     n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
     NB = m0 * m1 * m2
     for e in range(e_lo, e_hi):
@@ -153,198 +185,274 @@ def add_bounds(ev_site, ev_d, e_lo, e_hi, geo, TP, TM, up, dn):
                 bb = (q0 * m1 + q1) * m2
                 h = m2 - qx2
                 for t in range(h):
-                    up[bb + qx2 + t] += a * tr[bt + t]
-                    dn[bb + qx2 + t] += a * tf[bt + t]
+                    U[bb + qx2 + t] += a * tr[bt + t]
+                    D[bb + qx2 + t] += a * tf[bt + t]
                 for t in range(qx2):
-                    up[bb + t] += a * tr[bt + h + t]
-                    dn[bb + t] += a * tf[bt + h + t]
+                    U[bb + t] += a * tr[bt + h + t]
+                    D[bb + t] += a * tf[bt + h + t]
 
 
 @numba.njit(cache=True, nogil=True)
-def failing_blocks(umin, lmin, smax, up, dn, eb, E, gamma, thmax, fail):
-    """The blocks whose certificate fails at strain gamma, in increasing order, into fail; returns
-    (their count, the sum over them of the pending events, the sync's adds per site)."""
-    nf = 0
-    pend = 0
-    for b in range(umin.size):
-        sl = _slack(E, eb[b], smax[b], thmax, gamma, up[b], dn[b])
-        if umin[b] - up[b] - sl - gamma <= 0.0 or lmin[b] - dn[b] - sl + gamma <= 0.0:
-            fail[nf] = b
-            nf += 1
-            pend += E - eb[b] + 1
-    return nf, pend
-
-
-@numba.njit(cache=True, nogil=True)
-def _add_event(s, g, geo, o0, o1, o2, x, dv):
-    """s_j += dv G(j - x) on the block of origin (o0, o1, o2), row by row (sparse._add's operation)."""
+def _add_events(s, g, geo, r, ev_site, ev_d, e_lo, e_hi):
+    """s_j += d_e G(j - x_e) on the b2 sites of segment r, events e_lo .. e_hi - 1 in order (sparse._add's
+    operation, so that without flushes the field is bitwise the eager sparse path's)."""
     n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
-    x2 = x % n2
-    x1 = (x // n2) % n1
-    x0 = x // (n1 * n2)
-    c = o2 - x2
-    if c < 0:
-        c += n2
-    h = n2 - c
-    if h > b2:
-        h = b2
-    for a0 in range(b0):
-        g0 = o0 + a0 - x0
+    row = r // m2
+    q2 = r - row * m2
+    i0 = row // n1
+    i1 = row - i0 * n1
+    base = r * b2
+    o2 = q2 * b2
+    P = n1 * n2
+    for e in range(e_lo, e_hi):
+        x = ev_site[e]
+        dv = ev_d[e]
+        x0 = x // P
+        rest = x - x0 * P
+        x1 = rest // n2
+        x2 = rest - x1 * n2
+        g0 = i0 - x0
         if g0 < 0:
             g0 += n0
-        for a1 in range(b1):
-            g1 = o1 + a1 - x1
-            if g1 < 0:
-                g1 += n1
-            gr = (g0 * n1 + g1) * n2
-            sr = ((o0 + a0) * n1 + o1 + a1) * n2 + o2
+        g1 = i1 - x1
+        if g1 < 0:
+            g1 += n1
+        c = o2 - x2
+        if c < 0:
+            c += n2
+        gr = (g0 * n1 + g1) * n2 + c
+        h = n2 - c
+        if h >= b2:
+            for t in range(b2):
+                s[base + t] += dv * g[gr + t]
+        else:
             for t in range(h):
-                s[sr + t] += dv * g[gr + c + t]
+                s[base + t] += dv * g[gr + t]
             for t in range(h, b2):
-                s[sr + t] += dv * g[gr + c + t - n2]
+                s[base + t] += dv * g[gr + t - n2]
 
 
 @numba.njit(cache=True, nogil=True)
-def _stats(s, th, tu, geo, b, gamma, unstable, pos, do_scan):
-    """(umin, lmin, smax, margin min, its first flat index, new pos) of block b; with do_scan its unstable
-    sites (|s_j + gamma| > th_j, the eager scan's test) to unstable[pos:] in row order."""
-    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
-    q0 = b // (m1 * m2)
-    q1 = (b // m2) % m1
-    q2 = b % m2
-    o0, o1, o2 = q0 * b0, q1 * b1, q2 * b2
+def _segment_stats(s, th, tu, b2, r, gamma, unstable, pos, do_scan):
+    """(umin, lmin, smax, margin min, its first flat index, new pos) of segment r; with do_scan its
+    unstable sites (|s_j + gamma| > th_j, the eager scan's test) to unstable[pos:]."""
     um = np.inf
     lm = np.inf
     sm = 0.0
     mm = np.inf
     mj = -1
-    for a0 in range(b0):
-        for a1 in range(b1):
-            sr = ((o0 + a0) * n1 + o1 + a1) * n2 + o2
-            for t in range(b2):
-                j = sr + t
-                v = s[j]
-                tj = tu if tu > 0.0 else th[j]
-                if tj - v < um:
-                    um = tj - v
-                if tj + v < lm:
-                    lm = tj + v
-                if abs(v) > sm:
-                    sm = abs(v)
-                x = v + gamma
-                if tj - x < mm:
-                    mm = tj - x
-                    mj = j
-                if do_scan and abs(x) > tj:
-                    unstable[pos] = j
-                    pos += 1
+    base = r * b2
+    for t in range(b2):
+        j = base + t
+        v = s[j]
+        tj = tu if tu > 0.0 else th[j]
+        if tj - v < um:
+            um = tj - v
+        if tj + v < lm:
+            lm = tj + v
+        if abs(v) > sm:
+            sm = abs(v)
+        x = v + gamma
+        if tj - x < mm:
+            mm = tj - x
+            mj = j
+        if do_scan and abs(x) > tj:
+            unstable[pos] = j
+            pos += 1
     return um, lm, sm, mm, mj, pos
 
 
+class LazyArrays(NamedTuple):
+    """The lazy path's arrays (lazyfield.LazyField holds them; a record, records.py).
+
+    ev_site, ev_d   the events since the last flush (int64, float64)
+    TP, TM          bound_tables
+    U, D, keyU, keyD, smaxb    per block (module docstring)
+    eb, umin, lmin, smax, bu, bd   per segment
+    """
+
+    ev_site: np.ndarray
+    ev_d: np.ndarray
+    TP: np.ndarray
+    TM: np.ndarray
+    U: np.ndarray
+    D: np.ndarray
+    keyU: np.ndarray
+    keyD: np.ndarray
+    smaxb: np.ndarray
+    eb: np.ndarray
+    umin: np.ndarray
+    lmin: np.ndarray
+    smax: np.ndarray
+    bu: np.ndarray
+    bd: np.ndarray
+
+
 @numba.njit(cache=True, nogil=True)
-def sync_blocks(s, th, tu, g, geo, ev_site, ev_d, Ef, E, eb, blocks, nbl, umin, lmin, smax, up, dn,
-                gamma, unstable, pos, do_scan):
-    """Sync blocks[:nbl]: add each one's pending events (eb_b .. E - 1, in order), then scan it (its
-    stats anew, up = dn = 0, eb = E; with do_scan its unstable sites to unstable[pos:]). Returns pos."""
-    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
-    for i in range(nbl):
-        b = blocks[i]
-        q0 = b // (m1 * m2)
-        q1 = (b // m2) % m1
-        q2 = b % m2
-        o0, o1, o2 = q0 * b0, q1 * b1, q2 * b2
-        for e in range(eb[b] - Ef, E - Ef):
-            _add_event(s, g, geo, o0, o1, o2, ev_site[e], ev_d[e])
-        um, lm, sm, mm, mj, pos = _stats(s, th, tu, geo, b, gamma, unstable, pos, do_scan)
-        umin[b] = um
-        lmin[b] = lm
-        smax[b] = sm
-        up[b] = 0.0
-        dn[b] = 0.0
-        eb[b] = E
+def _sync_segment(s, th, tu, g, geo, z, Ef, E, r, b, gamma, unstable, pos, do_scan):
+    """Sync segment r (of block b): its pending events added, its stats anew; returns (its margin min,
+    the first index of it, pos)."""
+    _add_events(s, g, geo, r, z.ev_site, z.ev_d, z.eb[r] - Ef, E - Ef)
+    um, lm, sm, mm, mj, pos = _segment_stats(s, th, tu, geo.b2, r, gamma, unstable, pos, do_scan)
+    z.umin[r] = um
+    z.lmin[r] = lm
+    z.smax[r] = sm
+    z.bu[r] = z.U[b]
+    z.bd[r] = z.D[b]
+    z.eb[r] = E
+    return mm, mj, pos
+
+
+@numba.njit(cache=True, nogil=True)
+def _rekey(geo, z, b):
+    ku = np.inf
+    kd = np.inf
+    sm = 0.0
+    for a in range(geo.b0 * geo.b1):
+        r = _segment(geo, b, a)
+        if z.umin[r] + z.bu[r] < ku:
+            ku = z.umin[r] + z.bu[r]
+        if z.lmin[r] + z.bd[r] < kd:
+            kd = z.lmin[r] + z.bd[r]
+        if z.smax[r] > sm:
+            sm = z.smax[r]
+    z.keyU[b] = ku
+    z.keyD[b] = kd
+    z.smaxb[b] = sm
+
+
+@numba.njit(cache=True, nogil=True)
+def failing_segments(geo, z_w, E, Ef, gamma, thmax, fail, failb):
+    """The segments whose certificate fails at strain gamma into fail[:nf] (block order), their blocks
+    into failb[:nb]; returns (nf, nb, the sum over them of pending events + 1). A block is looked into
+    only when its key test fails (with twice the slack: it must fail whenever a segment of it does)."""
+    z = LazyArrays(*z_w)
+    nf = 0
+    nb = 0
+    pend = 0
+    for b in range(z.U.size):
+        Ub = z.U[b]
+        Db = z.D[b]
+        sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Ub, Db)
+        if z.keyU[b] - Ub - 2.0 * sl - gamma <= 0.0 or z.keyD[b] - Db - 2.0 * sl + gamma <= 0.0:
+            n0 = nf
+            for a in range(geo.b0 * geo.b1):
+                r = _segment(geo, b, a)
+                if (z.umin[r] - (Ub - z.bu[r]) - sl - gamma <= 0.0
+                        or z.lmin[r] - (Db - z.bd[r]) - sl + gamma <= 0.0):
+                    fail[nf] = r
+                    nf += 1
+                    pend += E - z.eb[r] + 1
+            if nf > n0:
+                failb[nb] = b
+                nb += 1
+    return nf, nb, pend
+
+
+@numba.njit(cache=True, nogil=True)
+def sync_segments(s, th, tu, g, geo, z_w, Ef, E, fail, nf, failb, nb, gamma, unstable, pos, do_scan):
+    """Sync fail[:nf] (unstable sites to unstable[pos:] with do_scan), re-key their blocks failb[:nb];
+    returns pos."""
+    z = LazyArrays(*z_w)
+    for i in range(nf):
+        r = fail[i]
+        _, _, pos = _sync_segment(s, th, tu, g, geo, z, Ef, E, r, _block_of_segment(geo, r), gamma, unstable,
+                                  pos, do_scan)
+    for i in range(nb):
+        _rekey(geo, z, failb[i])
     return pos
 
 
 @numba.njit(cache=True, nogil=True)
-def all_stats(s, th, tu, geo, umin, lmin, smax, up, dn, eb, E):
-    """Every block exact at E (after a reset or a flush): stats from s, no pending bound."""
+def all_stats(s, th, tu, geo, z_w, E):
+    """Every segment exact at E, U = D = 0 (after a reset or a flush)."""
+    z = LazyArrays(*z_w)
     dummy = np.zeros(1, dtype=np.int64)
-    for b in range(umin.size):
-        um, lm, sm, mm, mj, _ = _stats(s, th, tu, geo, b, 0.0, dummy, 0, False)
-        umin[b] = um
-        lmin[b] = lm
-        smax[b] = sm
-        up[b] = 0.0
-        dn[b] = 0.0
-        eb[b] = E
+    for r in range(z.eb.size):
+        um, lm, sm, mm, mj, _ = _segment_stats(s, th, tu, geo.b2, r, 0.0, dummy, 0, False)
+        z.umin[r] = um
+        z.lmin[r] = lm
+        z.smax[r] = sm
+        z.bu[r] = 0.0
+        z.bd[r] = 0.0
+        z.eb[r] = E
+    for b in range(z.U.size):
+        z.U[b] = 0.0
+        z.D[b] = 0.0
+        _rekey(geo, z, b)
 
 
 @numba.njit(cache=True, nogil=True)
-def fold_thresholds(s, th, sites, k, geo, umin, lmin):
-    """New thresholds of sites[:k] (whose blocks are exact now) folded into their blocks' minima."""
-    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
+def fold_thresholds(s, th, sites, k, geo, z_w):
+    """New thresholds of sites[:k] (whose segments are exact now) folded into the minima and keys."""
+    z = LazyArrays(*z_w)
+    b2 = geo.b2
     for i in range(k):
         j = sites[i]
-        x2 = j % n2
-        x1 = (j // n2) % n1
-        x0 = j // (n1 * n2)
-        b = ((x0 // b0) * m1 + x1 // b1) * m2 + x2 // b2
+        r = j // b2
+        b = _block_of_segment(geo, r)
         t = th[j]
-        if t - s[j] < umin[b]:
-            umin[b] = t - s[j]
-        if t + s[j] < lmin[b]:
-            lmin[b] = t + s[j]
+        if t - s[j] < z.umin[r]:
+            z.umin[r] = t - s[j]
+        if t + s[j] < z.lmin[r]:
+            z.lmin[r] = t + s[j]
+        if z.umin[r] + z.bu[r] < z.keyU[b]:
+            z.keyU[b] = z.umin[r] + z.bu[r]
+        if z.lmin[r] + z.bd[r] < z.keyD[b]:
+            z.keyD[b] = z.lmin[r] + z.bd[r]
 
 
 @numba.njit(cache=True, nogil=True)
-def trigger(s, th, tu, g, geo, ev_site, ev_d, Ef, E, eb, umin, lmin, smax, up, dn, gamma, thmax, cand):
+def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, cand):
     """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties, syncing only the
-    blocks that can hold it (module docstring); returns (i*, its margin, the blocks synced, the sum of
-    their pending events)."""
-    NB = umin.size
+    segments that can hold it (module docstring); returns (i*, its margin, the segments synced, the sum
+    of their pending events)."""
+    z = LazyArrays(*z_w)
+    nseg = geo.b0 * geo.b1
     best = np.inf
     b1 = 0
-    for b in range(NB):
-        lb = umin[b] - up[b] - _slack(E, eb[b], smax[b], thmax, gamma, up[b], dn[b])
+    for b in range(z.U.size):
+        lb = z.keyU[b] - z.U[b] - 2.0 * _slack(E, Ef, z.smaxb[b], thmax, gamma, z.U[b], z.D[b])
         if lb < best:
             best = lb
             b1 = b
+    sl = _slack(E, Ef, z.smaxb[b1], thmax, gamma, z.U[b1], z.D[b1])
+    r1 = _segment(geo, b1, 0)
+    best = np.inf
+    for a in range(nseg):
+        r = _segment(geo, b1, a)
+        lb = z.umin[r] - (z.U[b1] - z.bu[r]) - sl
+        if lb < best:
+            best = lb
+            r1 = r
     dummy = np.zeros(1, dtype=np.int64)
-    cand[0] = b1
     synced = 0
     pend = 0
-    if eb[b1] != E:
-        pend += E - eb[b1]
-        sync_blocks(s, th, tu, g, geo, ev_site, ev_d, Ef, E, eb, cand, 1, umin, lmin, smax, up, dn,
-                    gamma, dummy, 0, False)
+    if z.eb[r1] != E:
         synced += 1
-    um, lm, sm, m1, j1, _ = _stats(s, th, tu, geo, b1, gamma, dummy, 0, False)
+        pend += E - z.eb[r1]
+    m1, j1, _ = _sync_segment(s, th, tu, g, geo, z, Ef, E, r1, b1, gamma, dummy, 0, False)
+    _rekey(geo, z, b1)
     nc = 0
-    for b in range(NB):  # the lower bounds before any sync of this search (b1's is now its exact min)
-        if b == b1:
-            continue
-        lb = umin[b] - up[b] - _slack(E, eb[b], smax[b], thmax, gamma, up[b], dn[b])
-        if lb - gamma <= m1:
-            cand[nc] = b
-            nc += 1
-    need = 0
-    for i in range(nc):
-        if eb[cand[i]] != E:
-            pend += E - eb[cand[i]]
-            cand[need] = cand[i]
-            need += 1
-    # the exact ones among the candidates are scanned below without a sync
-    sync_blocks(s, th, tu, g, geo, ev_site, ev_d, Ef, E, eb, cand, need, umin, lmin, smax, up, dn,
-                gamma, dummy, 0, False)
-    synced += need
+    for b in range(z.U.size):
+        Ub = z.U[b]
+        sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Ub, z.D[b])
+        if z.keyU[b] - Ub - 2.0 * sl - gamma <= m1:
+            for a in range(nseg):
+                r = _segment(geo, b, a)
+                if r != r1 and z.umin[r] - (Ub - z.bu[r]) - sl - gamma <= m1:
+                    cand[nc] = r
+                    nc += 1
     bi, bm = j1, m1
-    for b in range(NB):
-        if b == b1:
-            continue
-        lb = umin[b] - up[b] - _slack(E, eb[b], smax[b], thmax, gamma, up[b], dn[b])
-        if eb[b] == E and lb - gamma <= bm:  # exact blocks whose minimum can beat bm (the synced ones too)
-            um, lm, sm, mm, mj, _ = _stats(s, th, tu, geo, b, gamma, dummy, 0, False)
-            if mm < bm or (mm == bm and mj < bi):
-                bm = mm
-                bi = mj
+    for i in range(nc):
+        r = cand[i]
+        b = _block_of_segment(geo, r)
+        if z.eb[r] != E:
+            synced += 1
+            pend += E - z.eb[r]
+        mm, mj, _ = _sync_segment(s, th, tu, g, geo, z, Ef, E, r, b, gamma, dummy, 0, False)
+        _rekey(geo, z, b)
+        if mm < bm or (mm == bm and mj < bi):
+            bm = mm
+            bi = mj
     return bi, bm, synced, pend

@@ -22,6 +22,7 @@ import numpy as np
 from . import lazy
 from .kernel import make_kernel
 from .observables import field_mean
+from .records import wire
 
 
 class LazyBoundViolation(AssertionError):
@@ -30,7 +31,8 @@ class LazyBoundViolation(AssertionError):
 
 
 class LazyField:
-    _STATE = ("sf", "ev_site", "ev_d", "eb", "up", "dn", "umin", "lmin", "smax")
+    _BLOCK = ("U", "D", "keyU", "keyD", "smaxb")
+    _SEGMENT = ("eb", "umin", "lmin", "smax", "bu", "bd")
     _SCALARS = ("E", "Ef", "thmax", "mean_f", "pend_dsum", "work")
 
     def __init__(self, prop, s: np.ndarray, th: np.ndarray, random_th: bool, period: int | None = None,
@@ -45,105 +47,101 @@ class LazyField:
         self.B = block if block is not None else lazy.BLOCK_SIDE[dim]
         self.geo = lazy.geometry(dim, L, self.B)
         self.NB = N // (self.B ** dim)
-        self.sites_per_block = self.B ** dim
+        self.NS = N // self.B
         self.period = period if period is not None else max(1, N // lazy.PERIOD_DIV)
         self.random_th = bool(random_th)
         self.g = make_kernel(dim, L).g.reshape(-1)
         tp, tm = lazy.bound_tables(self.g, self.geo)
         if bound_scale != 1.0:  # tests plant a wrong bound with it
             tp, tm = tp * bound_scale, tm * bound_scale
-        self.TP, self.TM = tp, tm
         self.sf = s.copy()
         cap = max(64, 2 * self.period)
-        self.ev_site = np.zeros(cap, dtype=np.int64)
-        self.ev_d = np.zeros(cap)
-        self.eb = np.zeros(self.NB, dtype=np.int64)
-        self.up = np.zeros(self.NB)
-        self.dn = np.zeros(self.NB)
-        self.umin = np.zeros(self.NB)
-        self.lmin = np.zeros(self.NB)
-        self.smax = np.zeros(self.NB)
-        self.fail = np.zeros(self.NB, dtype=np.int64)
+        z = {"ev_site": np.zeros(cap, dtype=np.int64), "ev_d": np.zeros(cap), "TP": tp, "TM": tm}
+        z.update({a: np.zeros(self.NB) for a in self._BLOCK})
+        z.update({a: np.zeros(self.NS) for a in self._SEGMENT})
+        z["eb"] = np.zeros(self.NS, dtype=np.int64)
+        self.z = lazy.LazyArrays(**z)
+        self._z_w = wire(self.z)
+        self.fail = np.zeros(self.NS, dtype=np.int64)
+        self.failb = np.zeros(self.NB, dtype=np.int64)
         self.E = 0
         self.Ef = 0
         self.thmax = float(th.max())
         self.mean_f = field_mean(s)
         self.pend_dsum = 0.0
         self.work = 0  # site adds of the syncs since the last flush (the flush rule)
-        self.stats = dict.fromkeys(("steps", "flushes", "synced_blocks", "sync_events", "trigger_synced",
+        self.stats = dict.fromkeys(("steps", "flushes", "synced", "sync_events", "trigger_synced",
                                     "trigger_sync_events", "triggers"), 0)
         self.debug = bool(debug)
         self.eager = s.copy() if debug else None
         self._tu = prop.uniform_threshold
-        lazy.all_stats(s, th, self._tu, self.geo, self.umin, self.lmin, self.smax, self.up, self.dn,
-                       self.eb, 0)
+        lazy.all_stats(s, th, self._tu, self.geo, self._z_w, 0)
 
     # ---- the engine's operations ---------------------------------------------------------------------
     def step(self, sites: np.ndarray, d: np.ndarray, k: int, th: np.ndarray, gamma: float,
              unstable: np.ndarray) -> int:
         """s += G * d[:k] at sites[:k] (deferred where certified), then the unstable sites of the new
         state into unstable[:nu] in increasing flat order (the eager scan's set); returns nu. The sites'
-        blocks must be exact (they are: the last step's or trigger's syncs, or a flush, found them), and
-        th already holds the sites' new thresholds. `unstable` may be `sites`."""
+        segments must be exact (they are: the last step's or trigger's syncs, or a flush, found them),
+        and th already holds the sites' new thresholds. `unstable` may be `sites`."""
         self._tu = self.prop.uniform_threshold
         self.stats["steps"] += 1
         if self.random_th:
-            lazy.fold_thresholds(self.s, th, sites, k, self.geo, self.umin, self.lmin)
+            lazy.fold_thresholds(self.s, th, sites, k, self.geo, self._z_w)
             self.thmax = max(self.thmax, float(th[sites[:k]].max()))
         if self.debug:
             self.prop.apply_sparse(self.eager, sites, d, k)
         lo = self.E - self.Ef
         self._append(sites, d, k)
         hi = self.E - self.Ef
-        N, NB = self.N, self.NB
-        if hi > self.period or lazy.BOUND_COST * k * NB > lazy.FLUSH_COST * N:
+        N = self.N
+        if hi > self.period or lazy.BOUND_COST * k * self.NB > lazy.FLUSH_COST * N:
             return self.flush(th, gamma, unstable)
-        lazy.add_bounds(self.ev_site, self.ev_d, lo, hi, self.geo, self.TP, self.TM, self.up, self.dn)
-        nf, pend = lazy.failing_blocks(self.umin, self.lmin, self.smax, self.up, self.dn, self.eb, self.E,
-                                       gamma, self.thmax, self.fail)
-        self.work += pend * self.sites_per_block
+        z = self.z
+        lazy.add_bounds(z.ev_site, z.ev_d, lo, hi, self.geo, z.TP, z.TM, z.U, z.D)
+        nf, nb, pend = lazy.failing_segments(self.geo, self._z_w, self.E, self.Ef, gamma, self.thmax,
+                                             self.fail, self.failb)
+        self.work += pend * self.B
         if lazy.SYNC_COST * self.work > lazy.FLUSH_COST * N:  # the syncs since the last flush cost one
             return self.flush(th, gamma, unstable)
         self.stats["sync_events"] += pend
-        nu = lazy.sync_blocks(self.s, th, self._tu, self.g, self.geo, self.ev_site, self.ev_d, self.Ef,
-                              self.E, self.eb, self.fail, nf, self.umin, self.lmin, self.smax, self.up,
-                              self.dn, gamma, unstable, 0, True)
+        self.stats["synced"] += nf
+        nu = lazy.sync_segments(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef, self.E, self.fail,
+                                nf, self.failb, nb, gamma, unstable, 0, True)
         unstable[:nu].sort()
-        self.stats["synced_blocks"] += nf
         if self.debug:
-            self._check(th, gamma, unstable, nu, self.fail[:nf])
+            self._check(th, gamma, unstable, nu)
         return nu
 
     def next_trigger(self, th: np.ndarray, gamma: float) -> tuple[int, float]:
         """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties."""
         self._tu = self.prop.uniform_threshold
-        cand = self.fail
-        i, x, synced, pend = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self.ev_site, self.ev_d,
-                                    self.Ef, self.E, self.eb, self.umin, self.lmin, self.smax, self.up,
-                                    self.dn, gamma, self.thmax, cand)
+        i, x, synced, pend = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef, self.E,
+                                          gamma, self.thmax, self.fail)
         self.stats["triggers"] += 1
         self.stats["trigger_synced"] += synced
         self.stats["trigger_sync_events"] += pend
-        self.work += pend * self.sites_per_block
+        self.work += pend * self.B
         if self.debug:
             m = th - (self.eager + gamma)
             ie = int(np.argmin(m))
             if ie != i or abs(m[ie] - x) > 1e-12:
                 raise LazyBoundViolation(f"trigger {i} (margin {x!r}) != the eager copy's {ie} ({m[ie]!r})")
-            self._check_bounds(gamma, np.flatnonzero(self.eb != self.E))
+            self._check_bounds()
         return int(i), float(x)
 
     def flush(self, th: np.ndarray | None, gamma: float, unstable: np.ndarray | None) -> int:
-        """Every pending event onto sf by one FFT, s = sf, every block exact; with th, the scan's
+        """Every pending event onto sf by one FFT, s = sf, every segment exact; with th, the scan's
         unstable sites into unstable[:nu] (flat order). Returns nu (0 without th)."""
         n = self.E - self.Ef
-        prop = self.prop
-        if n:
-            if th is None:
-                prop.apply_fft(self.sf, self.ev_site, self.ev_d, n)
-            else:
-                nu = prop.apply_fft(self.sf, self.ev_site, self.ev_d, n, th, gamma, unstable)
-        if th is not None and not n:
+        prop, z = self.prop, self.z
+        nu = 0
+        if th is None:
+            if n:
+                prop.apply_fft(self.sf, z.ev_site, z.ev_d, n)
+        elif n:
+            nu = prop.apply_fft(self.sf, z.ev_site, z.ev_d, n, th, gamma, unstable)
+        else:
             nu = prop.scan(self.sf, th, gamma, unstable)
         self.s[:] = self.sf
         self.Ef = self.E
@@ -152,15 +150,16 @@ class LazyField:
         self.work = 0
         self.stats["flushes"] += 1
         if th is not None:
-            lazy.all_stats(self.s, th, self._tu, self.geo, self.umin, self.lmin, self.smax, self.up,
-                           self.dn, self.eb, self.E)
+            lazy.all_stats(self.s, th, self._tu, self.geo, self._z_w, self.E)
             if self.debug:
-                self._check(th, gamma, unstable, nu, np.arange(self.NB))
-            return nu
-        self.eb[:] = self.E
-        self.up[:] = 0.0
-        self.dn[:] = 0.0
-        return 0
+                self._check(th, gamma, unstable, nu)
+        else:
+            z.eb[:] = self.E
+            z.U[:] = 0.0
+            z.D[:] = 0.0
+            z.bu[:] = 0.0
+            z.bd[:] = 0.0
+        return nu
 
     def mean(self) -> float:
         """mean(s) of the exact field: the mean at the last flush minus (sum of the pending d) / N
@@ -170,60 +169,65 @@ class LazyField:
     # ---- internals ------------------------------------------------------------------------------------
     def _append(self, sites: np.ndarray, d: np.ndarray, k: int) -> None:
         lo = self.E - self.Ef
-        if lo + k > self.ev_site.size:
-            cap = max(2 * self.ev_site.size, lo + k)
-            self.ev_site = np.concatenate([self.ev_site[:lo], np.zeros(cap - lo, dtype=np.int64)])
-            self.ev_d = np.concatenate([self.ev_d[:lo], np.zeros(cap - lo)])
-        self.ev_site[lo:lo + k] = sites[:k]
-        self.ev_d[lo:lo + k] = d[:k]
+        z = self.z
+        if lo + k > z.ev_site.size:
+            cap = max(2 * z.ev_site.size, lo + k)
+            self.z = z = z._replace(ev_site=np.concatenate([z.ev_site[:lo], np.zeros(cap - lo, dtype=np.int64)]),
+                                    ev_d=np.concatenate([z.ev_d[:lo], np.zeros(cap - lo)]))
+            self._z_w = wire(z)
+        z.ev_site[lo:lo + k] = sites[:k]
+        z.ev_d[lo:lo + k] = d[:k]
         self.pend_dsum += float(np.sum(d[:k]))
         self.E += k
 
-    def _block_of(self, j: np.ndarray) -> np.ndarray:
-        n0, n1, n2, b0, b1, b2, m0, m1, m2 = self.geo
-        x2, x1, x0 = j % n2, (j // n2) % n1, j // (n1 * n2)
-        return ((x0 // b0) * m1 + x1 // b1) * m2 + x2 // b2
-
-    def _check(self, th, gamma, unstable, nu, synced) -> None:
+    def _check(self, th, gamma, unstable, nu) -> None:
         ue = np.flatnonzero(np.abs(self.eager + gamma) > th)
         if not np.array_equal(ue, unstable[:nu]):
             raise LazyBoundViolation(f"unstable set {unstable[:nu][:8]}... ({nu}) != the eager copy's "
                                      f"{ue[:8]}... ({ue.size})")
-        deferred = np.setdiff1d(np.arange(self.NB), synced)
-        self._check_bounds(gamma, deferred)
+        self._check_bounds()
 
-    def _check_bounds(self, gamma, deferred) -> None:
-        """Every site of a deferred block moved by at most its block's bounds since its sync."""
-        if not deferred.size:
+    def _check_bounds(self) -> None:
+        """Every site of a deferred segment moved by at most its block's bounds since its sync."""
+        z, B = self.z, self.B
+        seg = np.arange(self.N) // B
+        sel = z.eb[seg] != self.E
+        if not np.any(sel):
             return
-        blk = self._block_of(np.arange(self.N))
-        sel = np.isin(blk, deferred)
+        r = seg[sel]
+        b = np.array([_block(self.geo, int(x)) for x in np.unique(r)])
+        blk = dict(zip(np.unique(r).tolist(), b.tolist()))
+        bj = np.array([blk[x] for x in r.tolist()])
         move = self.eager[sel] - self.s[sel]
-        b = blk[sel]
         tol = 1e-12
-        over = (move > self.up[b] + tol) | (-move > self.dn[b] + tol)
+        over = (move > z.U[bj] - z.bu[r] + tol) | (-move > z.D[bj] - z.bd[r] + tol)
         if np.any(over):
-            j = np.flatnonzero(sel)[np.flatnonzero(over)[0]]
-            bj = self._block_of(np.array([j]))[0]
-            raise LazyBoundViolation(f"site {j} of deferred block {bj} moved {self.eager[j] - self.s[j]!r}, "
-                                     f"bounds +{self.up[bj]!r} / -{self.dn[bj]!r}")
+            i = np.flatnonzero(over)[0]
+            j = np.flatnonzero(sel)[i]
+            raise LazyBoundViolation(f"site {j} of deferred segment {r[i]} moved {move[i]!r}, bounds "
+                                     f"+{z.U[bj[i]] - z.bu[r[i]]!r} / -{z.D[bj[i]] - z.bd[r[i]]!r}")
 
     # ---- saved state ----------------------------------------------------------------------------------
     def get_state(self) -> dict[str, np.ndarray]:
         n = self.E - self.Ef
-        st = {f"lazy_{a}": getattr(self, a).copy() for a in self._STATE}
-        st["lazy_ev_site"] = self.ev_site[:n].copy()
-        st["lazy_ev_d"] = self.ev_d[:n].copy()
+        z = self.z
+        st = {f"lazy_{a}": getattr(z, a).copy() for a in self._BLOCK + self._SEGMENT}
+        st["lazy_sf"] = self.sf.copy()
+        st["lazy_ev_site"] = z.ev_site[:n].copy()
+        st["lazy_ev_d"] = z.ev_d[:n].copy()
         st.update({f"lazy_{a}": np.array(getattr(self, a)) for a in self._SCALARS})
         return st
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
+        if self.eager is not None:
+            raise ValueError("debug mode cannot resume a saved state (its eager copy is not saved)")
         for a in self._SCALARS:
             v = np.asarray(state[f"lazy_{a}"])
             setattr(self, a, int(v) if v.dtype.kind == "i" else float(v))
         n = self.E - self.Ef
-        for a in ("sf", "eb", "up", "dn", "umin", "lmin", "smax"):
-            cur = getattr(self, a)
+        z = self.z
+        for a in self._BLOCK + self._SEGMENT + ("sf",):
+            cur = self.sf if a == "sf" else getattr(z, a)
             v = np.asarray(state[f"lazy_{a}"])
             if v.shape != cur.shape or v.dtype != cur.dtype:
                 raise ValueError(f"state entry lazy_{a} has shape {v.shape} / {v.dtype}, expected "
@@ -233,10 +237,17 @@ class LazyField:
         d = np.asarray(state["lazy_ev_d"])
         if sites.shape != (n,) or d.shape != (n,):
             raise ValueError(f"state entries lazy_ev_site / lazy_ev_d must hold {n} pending events")
-        cap = max(self.ev_site.size, n)
-        self.ev_site = np.zeros(cap, dtype=np.int64)
-        self.ev_d = np.zeros(cap)
-        self.ev_site[:n] = sites
-        self.ev_d[:n] = d
-        if self.eager is not None:
-            raise ValueError("debug mode cannot resume a saved state (its eager copy is not saved)")
+        cap = max(z.ev_site.size, n)
+        ev_site, ev_d = np.zeros(cap, dtype=np.int64), np.zeros(cap)
+        ev_site[:n] = sites
+        ev_d[:n] = d
+        self.z = z._replace(ev_site=ev_site, ev_d=ev_d)
+        self._z_w = wire(self.z)
+
+
+def _block(geo: lazy.Geometry, r: int) -> int:
+    """The block of segment r (lazy._block_of_segment, in Python)."""
+    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
+    row, q2 = divmod(r, m2)
+    i0, i1 = divmod(row, n1)
+    return ((i0 // b0) * m1 + i1 // b1) * m2 + q2
