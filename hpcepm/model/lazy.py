@@ -154,16 +154,33 @@ def _segment(geo, b, a):
 
 
 @numba.njit(cache=True, nogil=True)
-def add_bounds(ev_site, ev_d, e_lo, e_hi, geo, TP, TM, U, D):
+def add_events(ev_site, ev_c, ev_d, lo, sites, d, k, geo):
+    """Events lo .. lo + k - 1 = (sites[m], d[m]), with their coordinates ev_c[:, e] = (x0, x1, x2)."""
+    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
+    P = n1 * n2
+    for m in range(k):
+        x = sites[m]
+        e = lo + m
+        ev_site[e] = x
+        ev_d[e] = d[m]
+        x0 = x // P
+        rest = x - x0 * P
+        x1 = rest // n2
+        ev_c[0, e] = x0
+        ev_c[1, e] = x1
+        ev_c[2, e] = rest - x1 * n2
+
+
+@numba.njit(cache=True, nogil=True)
+def add_bounds(ev_c, ev_d, e_lo, e_hi, geo, TP, TM, U, D):
     """U, D of every block += the bounds of the events e_lo .. e_hi - 1 (module docstring)."""
     n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
     NB = m0 * m1 * m2
     for e in range(e_lo, e_hi):
-        x = ev_site[e]
         dv = ev_d[e]
-        x2 = x % n2
-        x1 = (x // n2) % n1
-        x0 = x // (n1 * n2)
+        x0 = ev_c[0, e]
+        x1 = ev_c[1, e]
+        x2 = ev_c[2, e]
         qx0, p0 = x0 // b0, x0 % b0
         qx1, p1 = x1 // b1, x1 % b1
         qx2, p2 = x2 // b2, x2 % b2
@@ -193,7 +210,7 @@ def add_bounds(ev_site, ev_d, e_lo, e_hi, geo, TP, TM, U, D):
 
 
 @numba.njit(cache=True, nogil=True)
-def _add_events(s, g, geo, r, ev_site, ev_d, e_lo, e_hi):
+def _add_events(s, g, geo, r, ev_c, ev_d, e_lo, e_hi):
     """s_j += d_e G(j - x_e) on the b2 sites of segment r, events e_lo .. e_hi - 1 in order (sparse._add's
     operation, so that without flushes the field is bitwise the eager sparse path's)."""
     n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
@@ -203,14 +220,11 @@ def _add_events(s, g, geo, r, ev_site, ev_d, e_lo, e_hi):
     i1 = row - i0 * n1
     base = r * b2
     o2 = q2 * b2
-    P = n1 * n2
     for e in range(e_lo, e_hi):
-        x = ev_site[e]
         dv = ev_d[e]
-        x0 = x // P
-        rest = x - x0 * P
-        x1 = rest // n2
-        x2 = rest - x1 * n2
+        x0 = ev_c[0, e]
+        x1 = ev_c[1, e]
+        x2 = ev_c[2, e]
         g0 = i0 - x0
         if g0 < 0:
             g0 += n0
@@ -265,13 +279,14 @@ def _segment_stats(s, th, tu, b2, r, gamma, unstable, pos, do_scan):
 class LazyArrays(NamedTuple):
     """The lazy path's arrays (lazyfield.LazyField holds them; a record, records.py).
 
-    ev_site, ev_d   the events since the last flush (int64, float64)
+    ev_site, ev_d   the events since the last flush (int64, float64), ev_c their (x0, x1, x2) (3 x cap)
     TP, TM          bound_tables
     U, D, keyU, keyD, smaxb    per block (module docstring)
     eb, umin, lmin, smax, bu, bd   per segment
     """
 
     ev_site: np.ndarray
+    ev_c: np.ndarray
     ev_d: np.ndarray
     TP: np.ndarray
     TM: np.ndarray
@@ -292,7 +307,7 @@ class LazyArrays(NamedTuple):
 def _sync_segment(s, th, tu, g, geo, z, Ef, E, r, b, gamma, unstable, pos, do_scan):
     """Sync segment r (of block b): its pending events added, its stats anew; returns (its margin min,
     the first index of it, pos)."""
-    _add_events(s, g, geo, r, z.ev_site, z.ev_d, z.eb[r] - Ef, E - Ef)
+    _add_events(s, g, geo, r, z.ev_c, z.ev_d, z.eb[r] - Ef, E - Ef)
     um, lm, sm, mm, mj, pos = _segment_stats(s, th, tu, geo.b2, r, gamma, unstable, pos, do_scan)
     z.umin[r] = um
     z.lmin[r] = lm

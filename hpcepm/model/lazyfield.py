@@ -56,7 +56,8 @@ class LazyField:
             tp, tm = tp * bound_scale, tm * bound_scale
         self.sf = s.copy()
         cap = max(64, 2 * self.period)
-        z = {"ev_site": np.zeros(cap, dtype=np.int64), "ev_d": np.zeros(cap), "TP": tp, "TM": tm}
+        z = {"ev_site": np.zeros(cap, dtype=np.int64), "ev_c": np.zeros((3, cap), dtype=np.int64),
+             "ev_d": np.zeros(cap), "TP": tp, "TM": tm}
         z.update({a: np.zeros(self.NB) for a in self._BLOCK})
         z.update({a: np.zeros(self.NS) for a in self._SEGMENT})
         z["eb"] = np.zeros(self.NS, dtype=np.int64)
@@ -98,7 +99,7 @@ class LazyField:
         if hi > self.period or lazy.BOUND_COST * k * self.NB > lazy.FLUSH_COST * N:
             return self.flush(th, gamma, unstable)
         z = self.z
-        lazy.add_bounds(z.ev_site, z.ev_d, lo, hi, self.geo, z.TP, z.TM, z.U, z.D)
+        lazy.add_bounds(z.ev_c, z.ev_d, lo, hi, self.geo, z.TP, z.TM, z.U, z.D)
         nf, nb, pend = lazy.failing_segments(self.geo, self._z_w, self.E, self.Ef, gamma, self.thmax,
                                              self.fail, self.failb)
         self.work += pend * self.B
@@ -171,14 +172,19 @@ class LazyField:
         lo = self.E - self.Ef
         z = self.z
         if lo + k > z.ev_site.size:
-            cap = max(2 * z.ev_site.size, lo + k)
-            self.z = z = z._replace(ev_site=np.concatenate([z.ev_site[:lo], np.zeros(cap - lo, dtype=np.int64)]),
-                                    ev_d=np.concatenate([z.ev_d[:lo], np.zeros(cap - lo)]))
-            self._z_w = wire(z)
-        z.ev_site[lo:lo + k] = sites[:k]
-        z.ev_d[lo:lo + k] = d[:k]
+            self._grow(lo, max(2 * z.ev_site.size, lo + k))
+            z = self.z
+        lazy.add_events(z.ev_site, z.ev_c, z.ev_d, lo, sites, d, k, self.geo)
         self.pend_dsum += float(np.sum(d[:k]))
         self.E += k
+
+    def _grow(self, n: int, cap: int) -> None:
+        """Room for cap events, the first n kept."""
+        z = self.z
+        ev_site, ev_c, ev_d = np.zeros(cap, dtype=np.int64), np.zeros((3, cap), dtype=np.int64), np.zeros(cap)
+        ev_site[:n], ev_c[:, :n], ev_d[:n] = z.ev_site[:n], z.ev_c[:, :n], z.ev_d[:n]
+        self.z = z._replace(ev_site=ev_site, ev_c=ev_c, ev_d=ev_d)
+        self._z_w = wire(self.z)
 
     def _check(self, th, gamma, unstable, nu) -> None:
         ue = np.flatnonzero(np.abs(self.eager + gamma) > th)
@@ -237,12 +243,9 @@ class LazyField:
         d = np.asarray(state["lazy_ev_d"])
         if sites.shape != (n,) or d.shape != (n,):
             raise ValueError(f"state entries lazy_ev_site / lazy_ev_d must hold {n} pending events")
-        cap = max(z.ev_site.size, n)
-        ev_site, ev_d = np.zeros(cap, dtype=np.int64), np.zeros(cap)
-        ev_site[:n] = sites
-        ev_d[:n] = d
-        self.z = z._replace(ev_site=ev_site, ev_d=ev_d)
-        self._z_w = wire(self.z)
+        self._grow(0, max(z.ev_site.size, n))
+        lazy.add_events(self.z.ev_site, self.z.ev_c, self.z.ev_d, 0, sites.astype(np.int64), d.astype(np.float64),
+                        n, self.geo)
 
 
 def _block(geo: lazy.Geometry, r: int) -> int:
