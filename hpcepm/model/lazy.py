@@ -101,34 +101,41 @@ def geometry(dim: int, L: int, B: int) -> Geometry:
 
 
 def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
-    """(TP, TM), flat: T[p, dq] = max_{t in box} max(+-G(b dq - p + t), 0) for the source phase
-    p = x mod b (per axis) and the block offset dq = q - x // b (mod m): the bound of one unit event at x
-    on block q, contiguous in dq for each phase. Index ((p0 b1 + p1) b2 + p2) NB + (dq0 m1 + dq1) m2 + dq2."""
+    """(TC, TW), flat: the midrange and the half-range of G over the window of block q seen from a unit
+    event at x, TC = (max + min) / 2, TW = (max - min) / 2 of G(b dq - p + t) over t in the box, for the
+    source phase p = x mod b (per axis) and the block offset dq = q - x // b (mod m), so that
+    G(j - x) in [TC - TW, TC + TW] for every j of the block; contiguous in dq for each phase. Index
+    ((p0 b1 + p1) b2 + p2) NB + (dq0 m1 + dq1) m2 + dq2. TW is rounded up (one ulp of TC + TW on top)
+    so that the interval holds in floating point too."""
     n = (geo.n0, geo.n1, geo.n2)
     b = (geo.b0, geo.b1, geo.b2)
     m = (geo.m0, geo.m1, geo.m2)
     g3 = np.asarray(g, dtype=np.float64).reshape(n)
-    out = []
-    for sign in (1.0, -1.0):
-        a = np.maximum(sign * g3, 0.0)
+    idx = [(b[ax] * np.arange(m[ax])[None, :] - np.arange(b[ax])[:, None]) % n[ax] for ax in range(3)]
+    ext = []
+    for sign in (1.0, -1.0):  # box max of G, then of -G (the box min)
+        a = sign * g3
         for ax in range(3):  # box max over [o, o + b) on each axis in turn (periodic)
             acc = a.copy()
             for t in range(1, b[ax]):
                 np.maximum(acc, np.roll(a, -t, axis=ax), out=acc)
             a = acc
-        idx = [(b[ax] * np.arange(m[ax])[None, :] - np.arange(b[ax])[:, None]) % n[ax] for ax in range(3)]
         T = a[idx[0][:, None, None, :, None, None], idx[1][None, :, None, None, :, None],
               idx[2][None, None, :, None, None, :]]
-        out.append(np.ascontiguousarray(T).reshape(-1))
-    return out[0], out[1]
+        ext.append(sign * np.ascontiguousarray(T).reshape(-1))
+    hi, lo = ext
+    tc = 0.5 * (hi + lo)
+    tw = 0.5 * (hi - lo)
+    tw = np.nextafter(tw + np.spacing(np.abs(tc) + tw), np.inf)
+    return tc, tw
 
 
 # ---- numba loops ---------------------------------------------------------------------------------------
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _slack(E, Ef, smax, thmax, gamma, U, D):
-    return _U4 * (E - Ef + 4.0) * (smax + thmax + abs(gamma) + U + D)
+def _slack(E, Ef, smax, thmax, gamma, V, A):
+    return _U4 * (E - Ef + 4.0) * (smax + thmax + abs(gamma) + V + A)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -172,8 +179,8 @@ def add_events(ev_site, ev_c, ev_d, lo, sites, d, k, geo):
 
 
 @numba.njit(cache=True, nogil=True)
-def add_bounds(ev_c, ev_d, e_lo, e_hi, geo, TP, TM, U, D):
-    """U, D of every block += the bounds of the events e_lo .. e_hi - 1 (module docstring)."""
+def add_bounds(ev_c, ev_d, e_lo, e_hi, geo, TC, TW, S, V):
+    """S += d_e TC, V += |d_e| TW of every block for the events e_lo .. e_hi - 1 (module docstring)."""
     n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
     NB = m0 * m1 * m2
     for e in range(e_lo, e_hi):
@@ -186,10 +193,6 @@ def add_bounds(ev_c, ev_d, e_lo, e_hi, geo, TP, TM, U, D):
         qx2, p2 = x2 // b2, x2 % b2
         ph = ((p0 * b1 + p1) * b2 + p2) * NB
         a = abs(dv)
-        if dv >= 0.0:
-            tr, tf = TP, TM
-        else:
-            tr, tf = TM, TP
         for q0 in range(m0):
             dq0 = q0 - qx0
             if dq0 < 0:
@@ -202,11 +205,11 @@ def add_bounds(ev_c, ev_d, e_lo, e_hi, geo, TP, TM, U, D):
                 bb = (q0 * m1 + q1) * m2
                 h = m2 - qx2
                 for t in range(h):
-                    U[bb + qx2 + t] += a * tr[bt + t]
-                    D[bb + qx2 + t] += a * tf[bt + t]
+                    S[bb + qx2 + t] += dv * TC[bt + t]
+                    V[bb + qx2 + t] += a * TW[bt + t]
                 for t in range(qx2):
-                    U[bb + t] += a * tr[bt + h + t]
-                    D[bb + t] += a * tf[bt + h + t]
+                    S[bb + t] += dv * TC[bt + h + t]
+                    V[bb + t] += a * TW[bt + h + t]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -280,18 +283,18 @@ class LazyArrays(NamedTuple):
     """The lazy path's arrays (lazyfield.LazyField holds them; a record, records.py).
 
     ev_site, ev_d   the events since the last flush (int64, float64), ev_c their (x0, x1, x2) (3 x cap)
-    TP, TM          bound_tables
-    U, D, keyU, keyD, smaxb    per block (module docstring)
-    eb, umin, lmin, smax, bu, bd   per segment
+    TC, TW          bound_tables
+    S, V, keyU, keyD, smaxb    per block (module docstring)
+    eb, umin, lmin, smax, su, sv   per segment
     """
 
     ev_site: np.ndarray
     ev_c: np.ndarray
     ev_d: np.ndarray
-    TP: np.ndarray
-    TM: np.ndarray
-    U: np.ndarray
-    D: np.ndarray
+    TC: np.ndarray
+    TW: np.ndarray
+    S: np.ndarray
+    V: np.ndarray
     keyU: np.ndarray
     keyD: np.ndarray
     smaxb: np.ndarray
@@ -299,8 +302,8 @@ class LazyArrays(NamedTuple):
     umin: np.ndarray
     lmin: np.ndarray
     smax: np.ndarray
-    bu: np.ndarray
-    bd: np.ndarray
+    su: np.ndarray
+    sv: np.ndarray
 
 
 @numba.njit(cache=True, nogil=True)
@@ -312,8 +315,8 @@ def _sync_segment(s, th, tu, g, geo, z, Ef, E, r, b, gamma, unstable, pos, do_sc
     z.umin[r] = um
     z.lmin[r] = lm
     z.smax[r] = sm
-    z.bu[r] = z.U[b]
-    z.bd[r] = z.D[b]
+    z.su[r] = z.S[b]
+    z.sv[r] = z.V[b]
     z.eb[r] = E
     return mm, mj, pos
 
@@ -325,10 +328,12 @@ def _rekey(geo, z, b):
     sm = 0.0
     for a in range(geo.b0 * geo.b1):
         r = _segment(geo, b, a)
-        if z.umin[r] + z.bu[r] < ku:
-            ku = z.umin[r] + z.bu[r]
-        if z.lmin[r] + z.bd[r] < kd:
-            kd = z.lmin[r] + z.bd[r]
+        a_ = z.umin[r] + z.su[r] + z.sv[r]
+        if a_ < ku:
+            ku = a_
+        a_ = z.lmin[r] - z.su[r] + z.sv[r]
+        if a_ < kd:
+            kd = a_
         if z.smax[r] > sm:
             sm = z.smax[r]
     z.keyU[b] = ku
@@ -337,7 +342,7 @@ def _rekey(geo, z, b):
 
 
 @numba.njit(cache=True, nogil=True)
-def failing_segments(geo, z_w, E, Ef, gamma, thmax, fail, failb):
+def failing_segments(geo, z_w, E, Ef, gamma, thmax, A, fail, failb):
     """The segments whose certificate fails at strain gamma into fail[:nf] (block order), their blocks
     into failb[:nb]; returns (nf, nb, the sum over them of pending events + 1). A block is looked into
     only when its key test fails (with twice the slack: it must fail whenever a segment of it does)."""
@@ -345,16 +350,18 @@ def failing_segments(geo, z_w, E, Ef, gamma, thmax, fail, failb):
     nf = 0
     nb = 0
     pend = 0
-    for b in range(z.U.size):
-        Ub = z.U[b]
-        Db = z.D[b]
-        sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Ub, Db)
-        if z.keyU[b] - Ub - 2.0 * sl - gamma <= 0.0 or z.keyD[b] - Db - 2.0 * sl + gamma <= 0.0:
+    for b in range(z.S.size):
+        Sb = z.S[b]
+        Vb = z.V[b]
+        sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Vb, A)
+        if z.keyU[b] - Sb - Vb - 2.0 * sl - gamma <= 0.0 or z.keyD[b] + Sb - Vb - 2.0 * sl + gamma <= 0.0:
             n0 = nf
             for a in range(geo.b0 * geo.b1):
                 r = _segment(geo, b, a)
-                if (z.umin[r] - (Ub - z.bu[r]) - sl - gamma <= 0.0
-                        or z.lmin[r] - (Db - z.bd[r]) - sl + gamma <= 0.0):
+                ds = Sb - z.su[r]
+                dw = Vb - z.sv[r]
+                if (z.umin[r] - ds - dw - sl - gamma <= 0.0
+                        or z.lmin[r] + ds - dw - sl + gamma <= 0.0):
                     fail[nf] = r
                     nf += 1
                     pend += E - z.eb[r] + 1
@@ -388,12 +395,12 @@ def all_stats(s, th, tu, geo, z_w, E):
         z.umin[r] = um
         z.lmin[r] = lm
         z.smax[r] = sm
-        z.bu[r] = 0.0
-        z.bd[r] = 0.0
+        z.su[r] = 0.0
+        z.sv[r] = 0.0
         z.eb[r] = E
-    for b in range(z.U.size):
-        z.U[b] = 0.0
-        z.D[b] = 0.0
+    for b in range(z.S.size):
+        z.S[b] = 0.0
+        z.V[b] = 0.0
         _rekey(geo, z, b)
 
 
@@ -411,14 +418,14 @@ def fold_thresholds(s, th, sites, k, geo, z_w):
             z.umin[r] = t - s[j]
         if t + s[j] < z.lmin[r]:
             z.lmin[r] = t + s[j]
-        if z.umin[r] + z.bu[r] < z.keyU[b]:
-            z.keyU[b] = z.umin[r] + z.bu[r]
-        if z.lmin[r] + z.bd[r] < z.keyD[b]:
-            z.keyD[b] = z.lmin[r] + z.bd[r]
+        if z.umin[r] + z.su[r] + z.sv[r] < z.keyU[b]:
+            z.keyU[b] = z.umin[r] + z.su[r] + z.sv[r]
+        if z.lmin[r] - z.su[r] + z.sv[r] < z.keyD[b]:
+            z.keyD[b] = z.lmin[r] - z.su[r] + z.sv[r]
 
 
 @numba.njit(cache=True, nogil=True)
-def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, cand):
+def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand):
     """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties, syncing only the
     segments that can hold it (module docstring); returns (i*, its margin, the segments synced, the sum
     of their pending events)."""
@@ -426,17 +433,17 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, cand):
     nseg = geo.b0 * geo.b1
     best = np.inf
     b1 = 0
-    for b in range(z.U.size):
-        lb = z.keyU[b] - z.U[b] - 2.0 * _slack(E, Ef, z.smaxb[b], thmax, gamma, z.U[b], z.D[b])
+    for b in range(z.S.size):
+        lb = z.keyU[b] - z.S[b] - z.V[b] - 2.0 * _slack(E, Ef, z.smaxb[b], thmax, gamma, z.V[b], A)
         if lb < best:
             best = lb
             b1 = b
-    sl = _slack(E, Ef, z.smaxb[b1], thmax, gamma, z.U[b1], z.D[b1])
+    sl = _slack(E, Ef, z.smaxb[b1], thmax, gamma, z.V[b1], A)
     r1 = _segment(geo, b1, 0)
     best = np.inf
     for a in range(nseg):
         r = _segment(geo, b1, a)
-        lb = z.umin[r] - (z.U[b1] - z.bu[r]) - sl
+        lb = z.umin[r] - (z.S[b1] - z.su[r]) - (z.V[b1] - z.sv[r]) - sl
         if lb < best:
             best = lb
             r1 = r
@@ -449,13 +456,14 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, cand):
     m1, j1, _ = _sync_segment(s, th, tu, g, geo, z, Ef, E, r1, b1, gamma, dummy, 0, False)
     _rekey(geo, z, b1)
     nc = 0
-    for b in range(z.U.size):
-        Ub = z.U[b]
-        sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Ub, z.D[b])
-        if z.keyU[b] - Ub - 2.0 * sl - gamma <= m1:
+    for b in range(z.S.size):
+        Sb = z.S[b]
+        Vb = z.V[b]
+        sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Vb, A)
+        if z.keyU[b] - Sb - Vb - 2.0 * sl - gamma <= m1:
             for a in range(nseg):
                 r = _segment(geo, b, a)
-                if r != r1 and z.umin[r] - (Ub - z.bu[r]) - sl - gamma <= m1:
+                if r != r1 and z.umin[r] - (Sb - z.su[r]) - (Vb - z.sv[r]) - sl - gamma <= m1:
                     cand[nc] = r
                     nc += 1
     bi, bm = j1, m1

@@ -31,9 +31,9 @@ class LazyBoundViolation(AssertionError):
 
 
 class LazyField:
-    _BLOCK = ("U", "D", "keyU", "keyD", "smaxb")
-    _SEGMENT = ("eb", "umin", "lmin", "smax", "bu", "bd")
-    _SCALARS = ("E", "Ef", "thmax", "mean_f", "pend_dsum", "work")
+    _BLOCK = ("S", "V", "keyU", "keyD", "smaxb")
+    _SEGMENT = ("eb", "umin", "lmin", "smax", "su", "sv")
+    _SCALARS = ("E", "Ef", "thmax", "mean_f", "pend_dsum", "pend_abs", "work")
 
     def __init__(self, prop, s: np.ndarray, th: np.ndarray, random_th: bool, period: int | None = None,
                  block: int | None = None, debug: bool = False, bound_scale: float = 1.0) -> None:
@@ -51,13 +51,13 @@ class LazyField:
         self.period = period if period is not None else max(1, N // lazy.PERIOD_DIV)
         self.random_th = bool(random_th)
         self.g = make_kernel(dim, L).g.reshape(-1)
-        tp, tm = lazy.bound_tables(self.g, self.geo)
+        tc, tw = lazy.bound_tables(self.g, self.geo)
         if bound_scale != 1.0:  # tests plant a wrong bound with it
-            tp, tm = tp * bound_scale, tm * bound_scale
+            tw = tw * bound_scale
         self.sf = s.copy()
         cap = max(64, 2 * self.period)
         z = {"ev_site": np.zeros(cap, dtype=np.int64), "ev_c": np.zeros((3, cap), dtype=np.int64),
-             "ev_d": np.zeros(cap), "TP": tp, "TM": tm}
+             "ev_d": np.zeros(cap), "TC": tc, "TW": tw}
         z.update({a: np.zeros(self.NB) for a in self._BLOCK})
         z.update({a: np.zeros(self.NS) for a in self._SEGMENT})
         z["eb"] = np.zeros(self.NS, dtype=np.int64)
@@ -70,6 +70,7 @@ class LazyField:
         self.thmax = float(th.max())
         self.mean_f = field_mean(s)
         self.pend_dsum = 0.0
+        self.pend_abs = 0.0  # sum |d| of the pending events (the slack's bound on |S|)
         self.work = 0  # site adds of the syncs since the last flush (the flush rule)
         self.stats = dict.fromkeys(("steps", "flushes", "synced", "sync_events", "trigger_synced",
                                     "trigger_sync_events", "triggers"), 0)
@@ -99,9 +100,9 @@ class LazyField:
         if hi > self.period or lazy.BOUND_COST * k * self.NB > lazy.FLUSH_COST * N:
             return self.flush(th, gamma, unstable)
         z = self.z
-        lazy.add_bounds(z.ev_c, z.ev_d, lo, hi, self.geo, z.TP, z.TM, z.U, z.D)
+        lazy.add_bounds(z.ev_c, z.ev_d, lo, hi, self.geo, z.TC, z.TW, z.S, z.V)
         nf, nb, pend = lazy.failing_segments(self.geo, self._z_w, self.E, self.Ef, gamma, self.thmax,
-                                             self.fail, self.failb)
+                                             self.pend_abs, self.fail, self.failb)
         self.work += pend * self.B
         if lazy.SYNC_COST * self.work > lazy.FLUSH_COST * N:  # the syncs since the last flush cost one
             return self.flush(th, gamma, unstable)
@@ -118,7 +119,7 @@ class LazyField:
         """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties."""
         self._tu = self.prop.uniform_threshold
         i, x, synced, pend = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef, self.E,
-                                          gamma, self.thmax, self.fail)
+                                          gamma, self.thmax, self.pend_abs, self.fail)
         self.stats["triggers"] += 1
         self.stats["trigger_synced"] += synced
         self.stats["trigger_sync_events"] += pend
@@ -148,6 +149,7 @@ class LazyField:
         self.Ef = self.E
         self.mean_f = field_mean(self.sf)
         self.pend_dsum = 0.0
+        self.pend_abs = 0.0
         self.work = 0
         self.stats["flushes"] += 1
         if th is not None:
@@ -156,10 +158,10 @@ class LazyField:
                 self._check(th, gamma, unstable, nu)
         else:
             z.eb[:] = self.E
-            z.U[:] = 0.0
-            z.D[:] = 0.0
-            z.bu[:] = 0.0
-            z.bd[:] = 0.0
+            z.S[:] = 0.0
+            z.V[:] = 0.0
+            z.su[:] = 0.0
+            z.sv[:] = 0.0
         return nu
 
     def mean(self) -> float:
@@ -176,6 +178,7 @@ class LazyField:
             z = self.z
         lazy.add_events(z.ev_site, z.ev_c, z.ev_d, lo, sites, d, k, self.geo)
         self.pend_dsum += float(np.sum(d[:k]))
+        self.pend_abs += float(np.sum(np.abs(d[:k])))
         self.E += k
 
     def _grow(self, n: int, cap: int) -> None:
@@ -206,12 +209,13 @@ class LazyField:
         bj = np.array([blk[x] for x in r.tolist()])
         move = self.eager[sel] - self.s[sel]
         tol = 1e-12
-        over = (move > z.U[bj] - z.bu[r] + tol) | (-move > z.D[bj] - z.bd[r] + tol)
+        ds, dw = z.S[bj] - z.su[r], z.V[bj] - z.sv[r]
+        over = np.abs(move - ds) > dw + tol
         if np.any(over):
             i = np.flatnonzero(over)[0]
             j = np.flatnonzero(sel)[i]
             raise LazyBoundViolation(f"site {j} of deferred segment {r[i]} moved {move[i]!r}, bounds "
-                                     f"+{z.U[bj[i]] - z.bu[r[i]]!r} / -{z.D[bj[i]] - z.bd[r[i]]!r}")
+                                     f"{ds[i]!r} +- {dw[i]!r}")
 
     # ---- saved state ----------------------------------------------------------------------------------
     def get_state(self) -> dict[str, np.ndarray]:
