@@ -425,10 +425,12 @@ def fold_thresholds(s, th, sites, k, geo, z_w):
 
 
 @numba.njit(cache=True, nogil=True)
-def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand):
+def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb):
     """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties, syncing only the
-    segments that can hold it (module docstring); returns (i*, its margin, the segments synced, the sum
-    of their pending events)."""
+    segments that can hold it (module docstring), best first: the segment of the smallest lower bound,
+    then the candidates (lower bound <= its exact minimum) in increasing order of their lower bounds
+    until the next one's bound exceeds the smallest exact margin found. Returns (i*, its margin, the
+    segments synced, the sum of their pending events)."""
     z = LazyArrays(*z_w)
     nseg = geo.b0 * geo.b1
     best = np.inf
@@ -463,12 +465,17 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand):
         if z.keyU[b] - Sb - Vb - 2.0 * sl - gamma <= m1:
             for a in range(nseg):
                 r = _segment(geo, b, a)
-                if r != r1 and z.umin[r] - (Sb - z.su[r]) - (Vb - z.sv[r]) - sl - gamma <= m1:
+                lb = z.umin[r] - (Sb - z.su[r]) - (Vb - z.sv[r]) - sl - gamma
+                if r != r1 and lb <= m1:
                     cand[nc] = r
+                    candlb[nc] = lb
                     nc += 1
     bi, bm = j1, m1
+    order = np.argsort(candlb[:nc], kind="mergesort")
     for i in range(nc):
-        r = cand[i]
+        if candlb[order[i]] > bm:
+            break
+        r = cand[order[i]]
         b = _block_of_segment(geo, r)
         if z.eb[r] != E:
             synced += 1

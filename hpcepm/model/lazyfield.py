@@ -65,6 +65,7 @@ class LazyField:
         self._z_w = wire(self.z)
         self.fail = np.zeros(self.NS, dtype=np.int64)
         self.failb = np.zeros(self.NB, dtype=np.int64)
+        self.candlb = np.zeros(self.NS)
         self.E = 0
         self.Ef = 0
         self.thmax = float(th.max())
@@ -119,7 +120,7 @@ class LazyField:
         """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties."""
         self._tu = self.prop.uniform_threshold
         i, x, synced, pend = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef, self.E,
-                                          gamma, self.thmax, self.pend_abs, self.fail)
+                                          gamma, self.thmax, self.pend_abs, self.fail, self.candlb)
         self.stats["triggers"] += 1
         self.stats["trigger_synced"] += synced
         self.stats["trigger_sync_events"] += pend
