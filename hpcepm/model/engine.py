@@ -59,8 +59,8 @@ import numpy as np
 
 from . import precisions, stops, variants
 from .avalanche import _DONE, AvalancheAt, Draws, SparseSteps, _sparse_steps, avalanche_increments
-from .lazy import chooses_lazy, lazy_refusal
 from .lazyfield import LazyField
+from .paths import EAGER, LAZY, PATHS, default_path, lazy_refusal
 from .memory import draw_block
 from .observables import Recorder, field_mean, invariant_line_means
 from .propagator import Propagator
@@ -78,21 +78,19 @@ from .workers import use_threads
 # 2: precision; params without threads; draw blocks of any size. 3: the sparse_events counter (an older
 # state resumes with it -1, unknown: observables.Recorder.set_state). Reads 1 and 2 as well.
 STATE_VERSION = 3
-EAGER, LAZY = "eager", "lazy"  # the engine's paths (choose_path)
 READS_STATE_VERSIONS = (1, 2, 3)
 POLL_S = 0.2  # should_stop is polled at most this often
 
 
 def choose_path(params: SampleParams, path: str | None = None) -> str:
     """The engine path of a sample: `path` when given ('eager' or 'lazy', ValueError if the lazy path
-    cannot run it), else lazy where lazy.chooses_lazy says so (a pure function of dim, L, precision)."""
+    cannot run it), else paths.default_path (a pure function of dim, L and the precision)."""
     if path is None:
-        return LAZY if chooses_lazy(params.dim, params.L, params.precision) else EAGER
-    if path not in (EAGER, LAZY):
+        return default_path(params.dim, params.L, params.precision)
+    if path not in PATHS:
         raise ValueError(f"path must be {EAGER!r} or {LAZY!r}, got {path!r}")
-    why = lazy_refusal(params.dim, params.L, params.precision) if path == LAZY else ""
-    if why:
-        raise ValueError(f"path 'lazy': {why}")
+    if path == LAZY and params.precision != "float64":  # the block side is LazyField's to check
+        raise ValueError(f"path 'lazy': {lazy_refusal(params.dim, params.L, params.precision)}")
     return path
 
 
@@ -443,7 +441,7 @@ class Simulation:
             "z_buf": self._z.buf.copy(),
             "z_pos": np.array(self._z.pos),
             "z_rng": _bitgen_get(self._z.rng),
-            "path": np.array(self.path),
+            "path": np.array(PATHS.index(self.path)),
         }
         if self._lazy is not None:
             st.update(self._lazy.get_state())
@@ -468,7 +466,7 @@ class Simulation:
                              f"{bytes(_params_bytes(params)).decode()}")
         self = cls.__new__(cls)
         try:
-            path = str(np.asarray(state["path"])) if "path" in state else EAGER
+            path = PATHS[int(np.asarray(state["path"]))] if "path" in state else EAGER
             self._setup(params, int(np.asarray(state["fft_switch"])), path)
             N = params.N
             self.s = _exact(state, "s", (N,), self.prop.dtype)
@@ -492,8 +490,9 @@ class Simulation:
             self._z.buf, self._z.pos = _block_state(state, "z")
             _bitgen_set(rng_th, state["z_rng"])
             self.rec.set_state(state)
-            self._start_lazy(None)
-            if self._lazy is not None:
+            if self.path == LAZY:
+                self._start_lazy({"block": int(np.asarray(state["lazy_B"])),
+                                  "period": int(np.asarray(state["lazy_period"]))})
                 self._lazy.set_state(state)
         except KeyError as e:
             raise ValueError(f"state lacks entry {e.args[0]!r}") from None
@@ -518,6 +517,8 @@ def warm_up() -> None:
                                  gamma_max=0.5, dgamma=0.5, precision=precision)
                 for switch in (0, p.N):
                     Simulation(p, 0, switch=switch).advance()
+                if precision == "float64":
+                    Simulation(p, 0, path="lazy", lazy_options={"block": 2}).advance()
 
 
 __all__ = ["COUNTERS", "DrawBuffer", "Simulation", "run", "task_streams", "warm_up"]

@@ -49,35 +49,9 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from .kernel import make_kernel
+from .paths import BLOCK_SIDE, lazy_refusal  # noqa: F401  (re-exported for the engine)
 
-# Below these sizes the eager path is kept (the measured switch: benchmarks/lazy_engine.py, README).
-LAZY_MIN_L = {2: 512, 3: 64}
-BLOCK_SIDE = {2: 8, 3: 4}
-# A flush every N / PERIOD_DIV events (docs/LAZY.md: N/1024 best in site operations, N/256 in seconds).
-PERIOD_DIV = 512
-# Cost weights in units of one eager kernel-term add per site (docs/LAZY.md, "what an operation costs"):
-# a flush ~ an FFT step, a sync's add, a bound update per block and event.
-FLUSH_COST = 40.0
-SYNC_COST = 3.0
-BOUND_COST = 2.0
-REVISION = 1  # of the path's decisions and bits: joins the model's identity (engine.path_params)
 _U4 = 4.0 * 2.0 ** -53
-
-
-def lazy_refusal(dim: int, L: int, precision: str) -> str:
-    """Why the lazy path cannot run an L^dim lattice in `precision` ('' when it can)."""
-    if precision != "float64":
-        return "the lazy path is float64 only (the float32 slack after 1000 pending events is ~3e-3)"
-    B = BLOCK_SIDE[dim]
-    if L % B or L < 2 * B:
-        return f"L = {L} is not a multiple of the block side {B} (at least 2 blocks per axis)"
-    return ""
-
-
-def chooses_lazy(dim: int, L: int, precision: str) -> bool:
-    """The engine's default path: lazy from LAZY_MIN_L on, where it can run."""
-    return L >= LAZY_MIN_L[dim] and not lazy_refusal(dim, L, precision)
 
 
 class Geometry(NamedTuple):
@@ -386,11 +360,15 @@ def sync_segments(s, th, tu, g, geo, z_w, Ef, E, fail, nf, failb, nb, gamma, uns
 
 
 @numba.njit(cache=True, nogil=True)
-def all_stats(s, th, tu, geo, z_w, E):
-    """Every segment exact at E, U = D = 0 (after a reset or a flush)."""
+def all_stats(s, th, tu, geo, z_w, E, src):
+    """Every segment exact at E, S = V = 0 (after a reset or a flush), s = src first (a flush's copy of
+    sf, fused with the stats pass; src may be s)."""
     z = LazyArrays(*z_w)
     dummy = np.zeros(1, dtype=np.int64)
+    b2 = geo.b2
     for r in range(z.eb.size):
+        for j in range(r * b2, r * b2 + b2):
+            s[j] = src[j]
         um, lm, sm, mm, mj, _ = _segment_stats(s, th, tu, geo.b2, r, 0.0, dummy, 0, False)
         z.umin[r] = um
         z.lmin[r] = lm

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import lazy
+from . import lazy, paths
 from .kernel import make_kernel
 from .observables import field_mean
 from .records import wire
@@ -38,17 +38,17 @@ class LazyField:
     def __init__(self, prop, s: np.ndarray, th: np.ndarray, random_th: bool, period: int | None = None,
                  block: int | None = None, debug: bool = False, bound_scale: float = 1.0) -> None:
         dim, L = prop.dim, prop.L
-        why = lazy.lazy_refusal(dim, L, prop.precision)
+        why = paths.lazy_refusal(dim, L, prop.precision, block)
         if why:
             raise ValueError(f"lazy path: {why}")
         self.prop = prop
         self.s = s
         self.N = N = prop.N
-        self.B = block if block is not None else lazy.BLOCK_SIDE[dim]
+        self.B = block if block is not None else paths.BLOCK_SIDE[dim]
         self.geo = lazy.geometry(dim, L, self.B)
         self.NB = N // (self.B ** dim)
         self.NS = N // self.B
-        self.period = period if period is not None else max(1, N // lazy.PERIOD_DIV)
+        self.period = period if period is not None else max(1, N // paths.PERIOD_DIV)
         self.random_th = bool(random_th)
         self.g = make_kernel(dim, L).g.reshape(-1)
         tc, tw = lazy.bound_tables(self.g, self.geo)
@@ -78,7 +78,7 @@ class LazyField:
         self.debug = bool(debug)
         self.eager = s.copy() if debug else None
         self._tu = prop.uniform_threshold
-        lazy.all_stats(s, th, self._tu, self.geo, self._z_w, 0)
+        lazy.all_stats(s, th, self._tu, self.geo, self._z_w, 0, s)
 
     # ---- the engine's operations ---------------------------------------------------------------------
     def step(self, sites: np.ndarray, d: np.ndarray, k: int, th: np.ndarray, gamma: float,
@@ -98,14 +98,14 @@ class LazyField:
         self._append(sites, d, k)
         hi = self.E - self.Ef
         N = self.N
-        if hi > self.period or lazy.BOUND_COST * k * self.NB > lazy.FLUSH_COST * N:
+        if hi > self.period or paths.BOUND_COST * k * self.NB > paths.FLUSH_COST * N:
             return self.flush(th, gamma, unstable)
         z = self.z
         lazy.add_bounds(z.ev_c, z.ev_d, lo, hi, self.geo, z.TC, z.TW, z.S, z.V)
         nf, nb, pend = lazy.failing_segments(self.geo, self._z_w, self.E, self.Ef, gamma, self.thmax,
                                              self.pend_abs, self.fail, self.failb)
         self.work += pend * self.B
-        if lazy.SYNC_COST * self.work > lazy.FLUSH_COST * N:  # the syncs since the last flush cost one
+        if self.work > paths.FLUSH_COST * N:  # the syncs since the last flush cost one
             return self.flush(th, gamma, unstable)
         self.stats["sync_events"] += pend
         self.stats["synced"] += nf
@@ -146,7 +146,6 @@ class LazyField:
             nu = prop.apply_fft(self.sf, z.ev_site, z.ev_d, n, th, gamma, unstable)
         else:
             nu = prop.scan(self.sf, th, gamma, unstable)
-        self.s[:] = self.sf
         self.Ef = self.E
         self.mean_f = field_mean(self.sf)
         self.pend_dsum = 0.0
@@ -154,16 +153,25 @@ class LazyField:
         self.work = 0
         self.stats["flushes"] += 1
         if th is not None:
-            lazy.all_stats(self.s, th, self._tu, self.geo, self._z_w, self.E)
+            lazy.all_stats(self.s, th, self._tu, self.geo, self._z_w, self.E, self.sf)
             if self.debug:
                 self._check(th, gamma, unstable, nu)
         else:
+            self.s[:] = self.sf
             z.eb[:] = self.E
             z.S[:] = 0.0
             z.V[:] = 0.0
             z.su[:] = 0.0
             z.sv[:] = 0.0
         return nu
+
+    def sync_all(self, th: np.ndarray, gamma: float) -> None:
+        """Sync every segment with its pending events (the sparse add; tests: without a flush the field
+        is then bitwise the eager sparse path's)."""
+        seg = np.arange(self.NS, dtype=np.int64)
+        blocks = np.arange(self.NB, dtype=np.int64)
+        lazy.sync_segments(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef, self.E, seg, self.NS,
+                           blocks, self.NB, gamma, self.fail, 0, False)
 
     def mean(self) -> float:
         """mean(s) of the exact field: the mean at the last flush minus (sum of the pending d) / N
@@ -227,6 +235,8 @@ class LazyField:
         st["lazy_ev_site"] = z.ev_site[:n].copy()
         st["lazy_ev_d"] = z.ev_d[:n].copy()
         st.update({f"lazy_{a}": np.array(getattr(self, a)) for a in self._SCALARS})
+        st["lazy_B"] = np.array(self.B)
+        st["lazy_period"] = np.array(self.period)
         return st
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
