@@ -129,27 +129,124 @@ def test_memory_peak_rss_within_15_percent(tmp_path):
     assert r["peak_rss"] <= est < 1.15 * r["peak_rss"], (est, r)
 
 
-def test_job_peak_adds_the_caches_of_larger_shapes():
-    """Largest first: while a smaller shape runs, the larger ones' kernels (16 cached), tables (2) and FFT
-    buffers (4) stay cached: model.memory.CACHED, the engine's lru sizes."""
+def test_job_peak_carry_holds_for_any_order():
+    """carry(X) = sum over the caches c of the OTHERS[c] largest other shapes' cached_c (plan/memory.py):
+    kernels 16 + 1 (the other table's float64 rows are its kernel's g), 1 other table, 4 FFT plans, the
+    lru sizes of the engine (model.memory.CACHED). The job peak is the same for every order of the shapes;
+    it is at least what the three lru caches hold of the other shapes in every order a worker can run 6
+    shapes in (each run: _table, then _fft_plan at the first FFT step, each asking make_kernel on a miss),
+    and equal to it for one of them. The largest "other" table is L = 64's plane table (4 MiB), not a
+    larger L's (2D float64 L >= 256 reads the kernel's own g: 0 bytes of table)."""
+    import itertools
+    from collections import OrderedDict
+
     from hpcepm.model import kernel, propagator
     from hpcepm.model.memory import CACHED
 
     assert CACHED == {"kernel": kernel.make_kernel.cache_info().maxsize,
                       "table": propagator._table.cache_info().maxsize,
                       "fft": propagator._fft_plan.cache_info().maxsize}
-    ps = [SampleParams(dim=2, L=L, R=0.3) for L in (32, 64, 128, 256, 512)]
+    assert memory.OTHERS == {"kernel": 17, "table": 1, "fft": 4}
+    ps = [SampleParams(dim=2, L=L, R=0.3) for L in (16, 32, 64, 128, 256, 512)]
     est = {p.L: memory.estimate_task(p) for p in ps}
-    peak, where = memory.job_peak_bytes(ps[::-1])
-    kern = {L: e.cached["kernel"] for L, e in est.items()}
-    fft = {L: e.cached["fft"] for L, e in est.items()}
-    table = {L: e.cached["table"] for L, e in est.items()}
-    order = [512, 256, 128, 64, 32]  # largest first
-    want = max(est[L].peak + sum(kern[b] for b in order[:i])  # 16 kernels: all of these
-               + sum(fft[b] for b in order[max(0, i - 3):i]) + sum(table[b] for b in order[max(0, i - 1):i])
-               for i, L in enumerate(order))
-    assert peak == want and want > est[32].peak + kern[512]
+    peak, where = memory.job_peak_bytes(ps)
+    assert memory.job_peak_bytes(ps[::-1]) == memory.job_peak_bytes(ps[2:] + ps[:2]) == (peak, where)
+
+    def largest(c, others, k):
+        return sum(sorted((est[L].cached[c] for L in others), reverse=True)[:k])
+
+    want = {X: est[X].peak + sum(largest(c, [L for L in est if L != X], k)
+                                 for c, k in (("kernel", 17), ("table", 1), ("fft", 4))) for X in est}
+    assert (peak, where) == (max(want.values()), (2, 512))
+    assert peak > est[512].peak + est[256].cached["kernel"] + est[256].cached["fft"]
     assert memory.job_peak_bytes(ps[-1:])[0] == est[512].peak
+
+    def touch(cache, key, size):  # functools.lru_cache: a hit or a new entry becomes the newest
+        hit = key in cache
+        cache[key] = True
+        cache.move_to_end(key)
+        while len(cache) > size:
+            cache.popitem(last=False)
+        return hit
+
+    worst = 0
+    for order in itertools.permutations(est):
+        caches = {c: OrderedDict() for c in CACHED}
+        for X in order:  # X's Propagator asks its table; before X's first FFT step, what is held of others:
+            if not touch(caches["table"], X, CACHED["table"]):
+                touch(caches["kernel"], X, CACHED["kernel"])
+            held = sum(est[L].cached[c] for c in CACHED for L in caches[c] if L != X)
+            worst = max(worst, est[X].peak + held)
+            if not touch(caches["fft"], X, CACHED["fft"]):
+                touch(caches["kernel"], X, CACHED["kernel"])
+    assert peak == worst, (peak, worst)  # reached by 16, 256, 128, 32, 64, 512 (64: the largest table)
+
+
+# A fresh process runs the tasks of a real job in the campaign's own order (todo_order by the planner's
+# predicted seconds) and reports, by tracemalloc (numpy's arrays), what stays allocated between tasks
+# (the caches) and each task's peak.
+_ORDER_PROBE = r"""
+import gc, json, sys, tracemalloc
+from pathlib import Path
+from hpcepm.campaign.scheduler import todo_order
+from hpcepm.cli.campaign import predicted_seconds
+from hpcepm.job.jobfile import parse_job
+from hpcepm.model.engine import Simulation, warm_up
+
+job = parse_job(sys.stdin.read(), Path("."))
+tasks = job.tasks()
+order = todo_order(tasks, [False] * len(tasks), predicted_seconds(tasks))
+warm_up()
+gc.collect()
+tracemalloc.start()
+out = []
+for i in order:
+    t = tasks[i]
+    before = tracemalloc.get_traced_memory()[0]
+    tracemalloc.reset_peak()
+    sim = Simulation(t.params, t.seed)
+    sim.advance()
+    sim.result()
+    peak = tracemalloc.get_traced_memory()[1]
+    del sim
+    gc.collect()
+    out.append({"L": t.params.L, "stop": t.params.stop, "before": before, "peak": peak})
+print(json.dumps(out))
+"""
+
+
+def test_job_peak_bounds_a_real_worker_in_the_campaigns_order():
+    """The campaign's order is not largest first: a full curve at 2D L = 128 (R = 0.4, gamma_max 2) is
+    predicted longer than a dn_final-stopped sample at L = 256 (R = 0.2; the paper-2d jobs' high wing and
+    core), so a worker runs L = 128 first and L = 256 with L = 128's kernel, table and FFT plan still
+    cached. Measured in a real run of that order: what stays allocated between the tasks is at most
+    L = 128's declared cached bytes and at least 95 % of them (measured 796,292 of 808,960), the job
+    peak covers L = 256's peak plus it (largest first, the old assumption, gave L = 256's peak alone),
+    and every measured task peak (above the interpreter's) is below the job peak."""
+    text = """
+name: order
+seed: 1
+gamma_max: 2.0
+stop: dn_final
+ensembles:
+  - {dim: 2, L: 128, R: [0.4], samples: 1, stop: gamma_max}
+  - {dim: 2, L: 256, R: [0.2], samples: 1}
+"""
+    job = parse_job(text, REPO)
+    r = subprocess.run([sys.executable, "-c", _ORDER_PROBE], input=text, cwd=REPO, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    runs = json.loads(r.stdout.strip().splitlines()[-1])
+    assert [(x["L"], x["stop"]) for x in runs] == [(128, "gamma_max"), (256, "dn_final")]
+    sizes = {p.L: p for p in (t.params for t in job.tasks())}
+    est = {L: memory.estimate_task(p) for L, p in sizes.items()}
+    small_cached = sum(est[128].cached.values())
+    residue = runs[1]["before"] - runs[0]["before"]  # L = 128's caches, alive while L = 256 runs
+    assert 0.95 * small_cached <= residue <= small_cached, (residue, est[128].cached)
+    peak, where = memory.job_peak_bytes(list(sizes.values()))
+    assert peak >= est[256].peak + residue, (peak, est[256].peak, residue)
+    assert (peak, where) == (est[256].peak + memory.carry_bytes([est[128]]), (2, 256))
+    assert all(x["peak"] <= peak for x in runs), (runs, peak)
 
 
 def test_result_file_size_matches_a_real_file(tmp_path):

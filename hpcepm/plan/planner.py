@@ -329,7 +329,7 @@ def format_plan(p: Plan) -> str:
         f"total: {p.core_h:.4g} core-hours ({p.core_h_lo:.3g}..{p.core_h_hi:.3g}, 2 sigma, errors added "
         f"linearly); result file {_size(p.file_bytes)}; checkpoint space {_size(p.ckpt_space)}; peak "
         f"memory per worker {_size(p.mem_peak)} (D={p.mem_peak_shape[0]} L={p.mem_peak_shape[1]}, with "
-        "the caches of larger shapes)"
+        "what the caches can keep of the other shapes)"
     )
     if p.slurm:
         s = p.slurm
