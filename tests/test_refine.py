@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -418,20 +419,72 @@ def test_refine_sigint_is_exit_130_nothing_written(runaway_pilot):
     assert not out.exists() and _listing(job.parent) == before
 
 
-def test_refine_refuses_a_window_over_the_cap(runaway_pilot, capsys, monkeypatch):
-    """A window holding more values than the cap per L: exit 2, one line naming the L, the window and the
-    cap, nothing written (the values are counted before any is listed)."""
+def test_refine_refuses_when_every_window_is_over_the_cap(runaway_pilot, capsys, monkeypatch):
+    """Every L's window holding more values than the cap per L (cap 8: the pilot's windows hold 17, 9, 29,
+    29, 29): no L can be refined, so exit 2, one line naming each L, its window and count, the cap and the
+    fix, nothing written (the values are counted before any is listed)."""
     import hpcepm.plan.refine as refine_mod
 
     job, h5 = runaway_pilot
-    monkeypatch.setattr(refine_mod, "MAX_VALUES_PER_L", 12)
+    monkeypatch.setattr(refine_mod, "MAX_VALUES_PER_L", 8)
     out = job.parent / "capped.yaml"
     before = _listing(job.parent)
     assert campaign_main([str(job), "--refine", str(h5), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     line = err.strip().splitlines()[-1]
-    assert line.startswith("hpcepm-campaign: error: D=2 L=") and "more than the cap of 12 per L" in line, err
+    assert line.startswith("hpcepm-campaign: error: no L can be refined, nothing written: D=2 L=256: "), err
+    for L, n in ((256, 17), (512, 9), (1024, 29), (2048, 29), (4096, 29)):
+        assert re.search(rf"D=2 L={L}: the [a-z ]+ window [0-9.]+\.\.[0-9.]+ at step [0-9.]+ holds {n} R "
+                         r"values, more than the cap of 8 per L", line), (L, line)
+    assert "add samples at this L" in line and "scan this L coarsely first" in line, line
     assert "Traceback" not in err and _listing(job.parent) == before
+
+
+@pytest.mark.parametrize("target", ["0.1", None], ids=["height-only", "per-quantity"])
+def test_refine_refines_every_L_within_the_cap(runaway_pilot, capsys, monkeypatch, target):
+    """One L over the cap no longer stops the others: with a cap of 20, L = 1024 / 2048 / 4096 (29 values
+    each in the window predicted from L = 256) are not refined, their members are the job's own, and each
+    gets one line (printout and stderr) naming the L, its window, the count, the cap and the fix, and an
+    entry in --json's `capped`; L = 256 and 512 (17 and 9 values) are refined, to the same members as
+    without the cap (height-only: the allocation is per L without --budget); exit 0, the job written
+    whole (no temporary left beside it)."""
+    import json
+
+    import hpcepm.plan.refine as refine_mod
+
+    job, h5 = runaway_pilot
+    tflag = ["--target-error", target] if target else []
+    free = job.parent / f"uncapped-{target}.yaml"
+    assert campaign_main([str(job), "--refine", str(h5), "--out", str(free), *tflag]) == 0
+    capsys.readouterr()
+    monkeypatch.setattr(refine_mod, "MAX_VALUES_PER_L", 20)
+    out = job.parent / f"partly-capped-{target}.yaml"
+    before = _listing(job.parent)
+    assert campaign_main([str(job), "--refine", str(h5), "--out", str(out), *tflag]) == 0
+    cap = capsys.readouterr()
+    assert _listing(job.parent) == sorted(before + [out.name])
+    old, new, unc = load_job(job).members(), load_job(out).members(), load_job(free).members()
+    assert new != old
+    for L in (1024, 2048, 4096):
+        assert {k: n for k, n in new.items() if k[1] == L} == {k: n for k, n in old.items() if k[1] == L}
+        want = (rf"^D=2 L={L}: the not extrapolated window [0-9.]+\.\.[0-9.]+ at step 0\.005 holds 29 R "
+                r"values, more than the cap of 20 per L: not refined, its tasks kept as they are; "
+                r"scan this L coarsely first")
+        assert len(re.findall(want, cap.out, re.M)) == 1, cap.out
+        assert len(re.findall(want.replace("^", "^hpcepm-campaign: warning: "), cap.err, re.M)) == 1, cap.err
+        assert f"# D=2 L={L}: not refined" in out.read_text()
+    for L in (256, 512):
+        assert any(n > old.get(k, 0) for k, n in new.items() if k[1] == L), L
+        if target:
+            assert {k: n for k, n in new.items() if k[1] == L} == {k: n for k, n in unc.items() if k[1] == L}
+    assert f"wrote {out}" in cap.out
+    out2 = job.parent / f"partly-capped-{target}.json.yaml"
+    assert campaign_main([str(job), "--refine", str(h5), "--out", str(out2), "--json", *tflag]) == 0
+    js = json.loads(capsys.readouterr().out)
+    assert [(c["L"], c["count"], c["cap"]) for c in js["capped"]] == [(1024, 29, 20), (2048, 29, 20),
+                                                                         (4096, 29, 20)]
+    assert sorted(w["L"] for w in js["windows"]) == [256, 512]
+    assert load_job(out2).members() == new
 
 
 def test_variant_axis_range_is_what_sample_params_accept():

@@ -52,7 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--refine",
         metavar="RESULTS.h5",
         nargs="+",
-        help="write an extended job with R values and samples around the chi_dis peak",
+        help="write an extended job with R values and samples around the chi_dis peak; an L whose "
+        "window would pass the cap of R values per L is kept as it is and said (exit 2, nothing written, "
+        "only when that leaves no L to refine)",
     )
     g.add_argument("--out", metavar="NEW_JOB.yaml", help="with --refine: the job file to write")
     g.add_argument(
@@ -146,7 +148,12 @@ def plan_main(args: argparse.Namespace) -> int:
 
 def refine_main(args: argparse.Namespace) -> int:
     """--refine: check the flags and files, refine, build the new job in memory, write it (atomically),
-    print the refinement and the plan of the added tasks (or --json). Nothing written on exit 2."""
+    print the refinement and the plan of the added tasks (or --json). Nothing written on exit 2.
+
+    An L whose window would hold more than the cap of R values per L (plan.windows.MAX_VALUES_PER_L) is
+    not refined: its tasks are kept as they are, the others are refined and written, exit 0, with one
+    line per capped L in the printout (and `capped` in --json) and on stderr. Exit 2, nothing written,
+    only when every L with a window is capped: a job that adds nothing is not worth a file."""
     from ..job import load_job
     from ..model import variants
     from ..plan.calibrate import load_model, points_from_results, wall_cpu_notes
@@ -210,6 +217,8 @@ def refine_main(args: argparse.Namespace) -> int:
                 f"{fmt_value(w.fwhm, w.fwhm_err)}, step {w.step:g}"
                 for w in r.windows
             )
+            + "".join(f"\nD={c.dim} L={c.L}: not refined, its {c.status} window {c.lo:.4g}..{c.hi:.4g} at "
+                      f"step {c.step:g} holds {c.count} {axis} values (cap {c.cap} per L)" for c in r.capped)
         )
         new = refined_job(job, r, out, header)
         delta = added_job(job, r)
@@ -235,6 +244,8 @@ def refine_main(args: argparse.Namespace) -> int:
         except OSError as e:
             return _err(f"--out {out}: cannot write ({e})")
         print(text)
+        for c in r.capped:  # also where only stdout is redirected (or is --json)
+            print(f"{PROG}: warning: {c.line()}", file=sys.stderr)
     finally:
         signal.signal(signal.SIGINT, previous)
     return EXIT_OK

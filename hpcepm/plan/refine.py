@@ -17,8 +17,11 @@ random_thresholds, whose values are then M = 1/x) and chi = chi_dis(Delta n_max)
                                 FWHM / 9; otherwise ("not extrapolated") the largest bracketed L's window
                                 widened by its x_c error and the drift of x_c across L, at its step
     every window                clamped to the variant's valid range (Variant.axis_range); more than
-                                windows.MAX_VALUES_PER_L grid values at one L: RefineError (exit 2),
-                                counted before any value is listed
+                                windows.MAX_VALUES_PER_L grid values at one L (counted before any value
+                                is listed): that L is not refined (its tasks kept as they are, a `Capped`
+                                line naming the L, its window, the count and the fix), the others are;
+                                RefineError (exit 2, nothing written) only when every L with a window is
+                                capped
     samples                     Var(height) = sum_j w_j^2 chi_j^2 g_j / n_j, w_j the weights of the
                                 least-squares parabola through the points with chi >= 0.8 max (at least 3)
                                 evaluated at x_c, g_j = n_j (err chi_j / chi_j)^2 measured (median of the L,
@@ -170,6 +173,44 @@ def allocate(groups: dict[tuple[int, int], list[PointPlan]], target: float, budg
 
 
 @dataclass
+class Capped:
+    """An L whose window holds more grid values than the cap: not refined, its tasks kept as they are."""
+
+    dim: int
+    L: int
+    status: str  # the window's rule (windows.py)
+    lo: float
+    hi: float
+    step: float
+    count: int  # grid values in lo..hi at step
+    cap: int
+    axis: str  # "R" (or "1/M")
+    why: str = ""  # the window's own messages
+
+    def describe(self) -> str:
+        """The L, its window and the count against the cap."""
+        return (f"D={self.dim} L={self.L}: the {self.status} window {self.lo:.4g}..{self.hi:.4g} at step "
+                f"{self.step:g} holds {self.count} {self.axis} values, more than the cap of {self.cap} per L")
+
+    def fix(self) -> str:
+        """What makes the window narrow enough: a scanned L's window is its peak's error; an L not
+        scanned gets the scanned L's window widened by their spread (windows.py)."""
+        if self.status in ("predicted", NOT_EXTRAPOLATED):
+            return ("scan this L coarsely first, or add samples or L values to the scan its window is "
+                    "predicted from, and refine again")
+        return "add samples at this L (its peak's error sets the window) and refine again"
+
+    def line(self) -> str:
+        """One line naming the L, the window, the count and the fix (the window's reasons last)."""
+        return (f"{self.describe()}: not refined, its tasks kept as they are; {self.fix()}"
+                + (f" (window: {self.why})" if self.why else ""))
+
+    def as_dict(self) -> dict:
+        return {"dim": self.dim, "L": self.L, "status": self.status, "lo": self.lo, "hi": self.hi,
+                "step": self.step, "count": self.count, "cap": self.cap, "message": self.line()}
+
+
+@dataclass
 class Refinement:
     windows: list[LWindow]
     points: dict[tuple[int, int], list[PointPlan]]
@@ -183,6 +224,7 @@ class Refinement:
     base: Any = None  # the job whose ensembles give each member its stop rule (sizing's full-curve values)
     quantities: list = field(default_factory=list)  # sizing.QuantityPlan per (D, L, quantity)
     forecast_source: str = ""
+    capped: list[Capped] = field(default_factory=list)  # L not refined: window over the cap per L
 
 
 def refine(
@@ -235,18 +277,20 @@ def refine(
             )
             continue
         windows[key] = _predicted_window(*key, br, decl.axis_range)
+    capped: list[Capped] = []
     for key, w in sorted(windows.items()):
         clamp_window(w, decl.axis_range, decl.axis_name)
         n = grid_count(w.lo, w.hi, w.step)
-        if n > MAX_VALUES_PER_L:
-            why = "; ".join(w.messages)
-            raise RefineError(
-                f"D={key[0]} L={key[1]}: the {w.status} window {w.lo:.4g}..{w.hi:.4g} at step {w.step:g} "
-                f"holds {n} {decl.axis_name} values, more than the cap of {MAX_VALUES_PER_L} per L"
-                + (f" ({why})" if why else "")
-                + ": the results do not locate the peak well enough to refine this L; add samples or L "
-                "values to the scan, or drop this L from the job for this round"
-            )
+        if n > MAX_VALUES_PER_L:  # this L is left as it is; the others are refined
+            capped.append(Capped(key[0], key[1], w.status, w.lo, w.hi, w.step, n, MAX_VALUES_PER_L,
+                                 decl.axis_name, "; ".join(w.messages)))
+            del windows[key]
+    if capped and not windows:
+        fixes = list(dict.fromkeys(c.fix() for c in capped))
+        raise RefineError(
+            "no L can be refined, nothing written: " + "; ".join(c.describe() for c in capped)
+            + ": the results do not locate the peak well enough; " + "; or ".join(fixes)
+        )
     # measured g = n (err chi / chi)^2
     meas = _measured(pts)
     g_all = [
@@ -319,13 +363,14 @@ def refine(
                 new_members[kk] = p.n_new
                 added[kk] = p.n_new - p.n_old
     for key, w in sorted(scanned.items()):
-        if key not in windows:
+        if key not in job_L:
             notes.append(
                 f"D={key[0]} L={key[1]} (in the results, not in the job): {w.status}, x_c "
                 f"{fmt_value(w.x_c, w.x_c_err)}, FWHM {fmt_value(w.fwhm, w.fwhm_err)}: used for the fits "
                 "across L"
             )
-    r = Refinement(list(windows.values()), groups, new_members, added, spent, budget_h, target, notes)
+    r = Refinement(list(windows.values()), groups, new_members, added, spent, budget_h, target, notes,
+                   capped=capped)
     if targets is not None:
         _size_by_forecast(r, job, model, result_files, targets, windows)
     return r
@@ -459,6 +504,7 @@ def format_refinement(r: Refinement, job) -> str:
         )
         for m in w.messages:
             lines.append(f"  {m}")
+    lines += [c.line() for c in r.capped]
     if r.targets is not None:
         from .sizing import format_sizing
 
@@ -489,6 +535,7 @@ def refinement_json(r: Refinement) -> dict:
             for p in pp
         ],
         "added": [{"dim": k[0], "L": k[1], "value": k[2], "n_added": n} for k, n in sorted(r.added.items())],
+        "capped": [c.as_dict() for c in r.capped],
         "notes": r.notes,
         "targets": r.targets,
         "forecast_source": r.forecast_source,
