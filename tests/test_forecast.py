@@ -19,7 +19,15 @@ from hpcepm.analysis import headline
 from hpcepm.analysis.samples import samples_for, scaled_error
 from hpcepm.cli.campaign import main as campaign_main
 from hpcepm.job.jobfile import load_job
-from hpcepm.plan.forecast import TARGETS, forecast_for, measure
+from hpcepm.plan.forecast import (
+    FALLBACK_NU,
+    TARGETS,
+    Measured,
+    forecast_for,
+    format_number,
+    measure,
+    measured_at,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -73,6 +81,45 @@ def test_samples_for_is_the_headlines_estimate():
 
 
 @pytest.mark.slow
+def test_measured_at_extrapolation_convention():
+    """forecast.measured_at (what --plan's forecast and --refine's sizing both ask): an L the table measured
+    is its own; another L takes L_top's (the largest measured) with h(L) = h(L_top) (L / L_top)^(-1/nu)
+    x_c(L) / x_c(L_top), x_c(L) = the paper's R_c(N) (else x_c(L_top), nu = FALLBACK_NU), s_D(L) =
+    s_D(L_top) (L / L_top)^(-a) and slope(L) = slope(L_top) (L / L_top)^(-b), a and b fitted over the
+    measured L, each rule said once; nothing of a D: None. format_number: 3 significant digits, a dash
+    where there is no number."""
+    from hpcepm.analysis import paper
+
+    def m(L, xc, h, sD, slope):
+        return Measured(2, L, n_pk=50, x_c=xc, x_c_err=0.01, height=10.0, height_err=1.0, h_left=h,
+                        h_right=2 * h, c_rc=0.5, c_h=0.7, c_chi=0.9, n_full=40, s_D=sD, slope=slope,
+                        x_o=0.34, x_o_err=0.01, x_o_from="crossing", c_o=1.2)
+
+    table = {(2, 32): m(32, 0.20, 0.08, 0.40, 2.0), (2, 64): m(64, 0.21, 0.06, 0.25, 1.6)}
+    own = measured_at(table, 2, 64)
+    for k in ("x_c", "x_c_err", "height", "height_err", "h_left", "h_right", "c_rc", "c_h", "c_chi", "n_pk",
+              "s_D", "slope", "x_o", "x_o_err", "c_o", "x_o_from"):
+        assert getattr(own, k) == getattr(table[(2, 64)], k), k
+    assert measured_at(table, 3, 64) is None
+    a, b = math.log(0.40 / 0.25) / math.log(2), math.log(2.0 / 1.6) / math.log(2)
+    rules: list[str] = []
+    got = measured_at(table, 2, 256, None, None, rules)
+    scale = 4 ** (-1 / FALLBACK_NU)
+    assert got.x_c == 0.21 and math.isclose(got.h_left, 0.06 * scale)
+    assert math.isclose(got.h_right, 0.12 * scale)
+    assert (got.c_rc, got.c_h, got.c_chi) == (0.5, 0.7, 0.9)
+    assert math.isclose(got.s_D, 0.25 * 4 ** (-a)) and math.isclose(got.slope, 1.6 * 4 ** (-b))
+    assert got.x_o == 0.34 and got.c_o == 1.2
+    assert len(rules) == 2 and all(r.startswith("2D|256|") for r in rules), rules
+    pd = paper.for_variant("standard").dims[2]
+    got = measured_at(table, 2, 256, pd)
+    xc = float(pd.rc(256**2))
+    assert math.isclose(got.x_c, xc)
+    assert math.isclose(got.h_left, 0.06 * 4 ** (-1 / pd.nu.value) * xc / 0.21)
+    assert format_number(0.123456) == "0.123" and format_number(1234.5, 4) == "1234"
+    assert format_number(float("nan")) == format_number(float("inf")) == "—"
+
+
 def test_forecast_from_a_pilot_predicts_the_second_campaigns_errors(campaigns):
     """Forecast made from a 60-sample pilot, for a job with 200 samples at other seeds: the second
     campaign's measured bootstrap error of the peak height lies within a factor 1.5 of the forecast, those

@@ -151,8 +151,8 @@ def test_refine_brackets_r_o_with_a_margin(pilots, tmp_path, capsys):
                                        (big3, d / "p3.h5", 3, 48, False)):
         job, r = _refine(path, h5)
         _, table = fcast.measure([str(h5)])
-        m = fcast._at(table, dim, L, paper.for_variant("standard").dims[dim],
-                      fcast.packaged_exponents(fcast.load_table()[1]), [])
+        m = fcast.measured_at(table, dim, L, paper.for_variant("standard").dims[dim],
+                              fcast.packaged_exponents(fcast.load_table()[1]), [])
         cands = [v for v, _ in m.x_o_cands] or [m.x_o]
         full = _full(r, job, L)
         w = next(w for w in r.windows if w.L == L)

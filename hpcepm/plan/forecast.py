@@ -235,9 +235,28 @@ def _fit_exp(table: dict[tuple[int, int], Measured], dim: int, attr: str) -> flo
     return -float(np.polyfit(np.log(L), np.log(v), 1)[0])
 
 
-def _at(table: dict[tuple[int, int], Measured], dim: int, L: int, paper_dim, packaged: dict | None,
-        rules: list[str]) -> Measured | None:
-    """The Measured of (dim, L): its own, or extrapolated from L_top by the module docstring's rules."""
+def measured_at(table: dict[tuple[int, int], Measured], dim: int, L: int, paper_dim=None,
+                packaged: dict | None = None, rules: list[str] | None = None) -> Measured | None:
+    """The Measured that forecasts (dim, L) from `table` (measure's or load_table's), by the module
+    docstring's rules; None when the table has nothing of dim. L's own peak values where the table
+    measured its peak, else from L_top = the largest L of dim with a peak:
+
+        x_c(L) = paper_dim.rc(L^D) (`paper_dim`: analysis.paper's PaperDim, the variant's paper), else
+                 x_c(L_top)
+        h(L)   = h(L_top) (L / L_top)^(-1/nu) x_c(L) / x_c(L_top)   (both half widths; nu the paper's,
+                 else FALLBACK_NU); c_rc, c_h, c_chi = L_top's
+
+    and L's own O values where it measured O, else from L_top = the largest L of dim with s_D:
+
+        s_D(L) = s_D(L_top) (L / L_top)^(-a)    a fitted over the measured L (2 or more), else packaged[dim]
+                                                (packaged_exponents of the packaged table), else a = 0
+        slope(L) = slope(L_top) (L / L_top)^(-b)    b fitted likewise, else 0
+        x_o(L) = the paper's R_o where it gives one, else x_o(L_top); x_o_cands both (the worse is kept)
+        c_o    = that of the largest L with one
+
+    Each extrapolation appends one line ("{D}D|{L}|rule") to `rules` when given (the forecast prints them)."""
+    if rules is None:
+        rules = []
     mine = [m for (d, _), m in table.items() if d == dim]
     if not mine:
         return None
@@ -301,8 +320,10 @@ def _step_of(xs: list[float], near: float) -> float:
     return abs(xs[k] - xs[j])
 
 
-def _fmt(v: float, d: int = 3) -> str:
-    return f"{v:.{d}g}" if math.isfinite(v) else "—"
+def format_number(v: float, digits: int = 3) -> str:
+    """`v` in `digits` significant digits ("{v:.{digits}g}"); "—" (an em dash) where it is not finite:
+    the forecast's tables' convention for a number they do not have (a count, an error)."""
+    return f"{v:.{digits}g}" if math.isfinite(v) else "—"
 
 
 def _peak_items(job, dim: int, L: int, pts: dict[float, int], m: Measured, ax: str) -> list[Item]:
@@ -367,7 +388,8 @@ def _ro_one(dim: int, L: int, full: dict[float, int], m: Measured, ax: str, xo: 
     n_all = float(np.median(list(full.values())))
     se_all = m.s_D / math.sqrt(n_all) if math.isfinite(m.s_D) else NAN
     ss = Item(dim, L, "stress-strain", n_all, NAN, se_all, "ok",
-              f"{len(xs)} full-curve points in {xs[0]:.3g}..{xs[-1]:.3g}, SE of O {_fmt(se_all, 2)}")
+              f"{len(xs)} full-curve points in {xs[0]:.3g}..{xs[-1]:.3g}, SE of O "
+              f"{format_number(se_all, 2)}")
     it = Item(dim, L, "R_o(L)", NAN, xo, NAN, "ok")
     if not (math.isfinite(xo) and math.isfinite(m.s_D) and math.isfinite(m.slope)):
         it.status, it.note = "not measurable", "no measured descent of O to forecast it from"
@@ -446,7 +468,7 @@ def forecast(job, source: str, table: dict[tuple[int, int], Measured], paper_dim
         full = {decl.axis_of(v): n for (d, LL, v), n in members.items()
                 if d == dim and LL == L and stops.get(job.member_stop(d, LL, v)).full_curves}
         pd = (paper_dims or {}).get(dim)
-        m = _at(table, dim, L, pd, packaged_a, fc.rules)
+        m = measured_at(table, dim, L, pd, packaged_a, fc.rules)
         if m is None:
             fc.items.append(Item(dim, L, "all", NAN, NAN, NAN, "not measurable",
                                  f"the calibration has no {dim}D measurement"))
@@ -504,8 +526,9 @@ def format_forecast(fc: Forecast) -> str:
            f"{'D':>2} {'L':>5}  {'quantity':<15} {'n':>6} {'value':>7} {'error':>8}  status"]
     for i in fc.items:
         err = (f"{i.error:.0%}" if i.quantity in ("peak height", "FWHM crossings") and math.isfinite(i.error)
-               else _fmt(i.error, 2))
-        out.append(f"{i.dim:>2} {i.L:>5}  {i.quantity:<15} {_fmt(i.n, 4):>6} {_fmt(i.value):>7} {err:>8}  "
+               else format_number(i.error, 2))
+        out.append(f"{i.dim:>2} {i.L:>5}  {i.quantity:<15} {format_number(i.n, 4):>6} "
+                   f"{format_number(i.value):>7} {err:>8}  "
                    f"{i.status}" + (f" ({i.note})" if i.note and i.status == "ok" else ""))
     for r in fc.rule_lines:
         out.append(f"  rule: {r}")

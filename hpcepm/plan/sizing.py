@@ -12,8 +12,8 @@ Targets (`--target-error rc=E,height=E,fwhm=E,ro=E`; a quantity not named keeps 
 A single number E keeps its old meaning: the relative error of the peak height for the greedy allocation
 (refine.allocate) alone, no forecast pass (the result of earlier versions, bitwise).
 
-Rules, per (D, L) of the refined job, with the forecast's Measured m (forecast._at: the pilot's own L, or
-extrapolated from its largest L) and the job's full-curve points (stop: gamma_max) at L:
+Rules, per (D, L) of the refined job, with the forecast's Measured m (forecast.measured_at: the pilot's own
+L, or extrapolated from its largest L) and the job's full-curve points (stop: gamma_max) at L:
 
     R_o window   x_o^k the forecast's candidates (the paper's R_o and this engine's), err = c_o s_D /
                  (sqrt(n_full) slope), margin = RO_MARGIN_STEPS full-curve steps; the full-curve points must
@@ -194,7 +194,7 @@ def size(job, members: dict, keys: list[tuple[int, int]], targets: dict[str, flo
     # -- R_o windows
     extra_ens = []
     for dim, L in keys:
-        m = fcast._at(table, dim, L, pdims.get(dim), a_pack, [])
+        m = fcast.measured_at(table, dim, L, pdims.get(dim), a_pack)
         full = {x: n for x, (k, n) in _at_L(sz.members, dim, L).items()
                 if _full_curves(job.member_stop(dim, L, x))}
         if m is None or not full or not (math.isfinite(m.s_D) and math.isfinite(m.slope) and m.slope > 0):
@@ -385,7 +385,7 @@ def _points_for(q: str, it, table, base, members, pdims, a_pack, decl) -> list[f
     vals = sorted(at)
     xs = {v: decl.axis_of(v) for v in vals}
     if q in ("rc", "height"):
-        m = fcast._at(table, it.dim, it.L, pdims.get(it.dim), a_pack, [])
+        m = fcast.measured_at(table, it.dim, it.L, pdims.get(it.dim), a_pack)
         lo, hi = m.x_c - m.h_left, m.x_c + m.h_right
         return [v for v in vals if lo <= xs[v] <= hi]
     if q == "fwhm":
@@ -393,7 +393,7 @@ def _points_for(q: str, it, table, base, members, pdims, a_pack, decl) -> list[f
     full = [v for v in vals if _full_curves(base.member_stop(it.dim, it.L, v))]
     if not full:
         return []
-    m = fcast._at(table, it.dim, it.L, pdims.get(it.dim), a_pack, [])
+    m = fcast.measured_at(table, it.dim, it.L, pdims.get(it.dim), a_pack)
     cands = [c for c, _ in m.x_o_cands] or [it.value]
     pick = set()
     for c in cands:
@@ -420,6 +420,6 @@ def format_sizing(plans: list[QuantityPlan], source: str, targets: dict[str, flo
         rel = p.quantity in ("peak height", "FWHM crossings")
         out.append(f"  {p.dim:>2} {p.L:>5}  {p.quantity:<15} {f(p.target, rel):>7} "
                    f"{f(p.error_before, rel):>8} {f(p.error_after, rel):>8} "
-                   f"{fcast._fmt(p.n_before, 4):>6} {fcast._fmt(p.n_after, 4):>6}  "
+                   f"{fcast.format_number(p.n_before, 4):>6} {fcast.format_number(p.n_after, 4):>6}  "
                    f"{p.why}" + (f" ({p.note})" if p.note else ""))
     return out
