@@ -217,12 +217,13 @@ print(json.dumps(out))
 
 def test_job_peak_bounds_a_real_worker_in_the_campaigns_order():
     """The campaign's order is not largest first: a full curve at 2D L = 128 (R = 0.4, gamma_max 2) is
-    predicted longer than a dn_final-stopped sample at L = 256 (R = 0.2; the paper-2d jobs' high wing and
-    core), so a worker runs L = 128 first and L = 256 with L = 128's kernel, table and FFT plan still
-    cached. Measured in a real run of that order: what stays allocated between the tasks is at most
-    L = 128's declared cached bytes and at least 95 % of them (measured 796,292 of 808,960), the job
-    peak covers L = 256's peak plus it (largest first, the old assumption, gave L = 256's peak alone),
-    and every measured task peak (above the interpreter's) is below the job peak."""
+    predicted longer than a dn_final-stopped sample at L = 256 (R = 0.1; the paper-2d jobs' high wing and
+    low wing: predicted 0.17 s against 0.036 s), so a worker runs L = 128 first and L = 256 with L = 128's
+    kernel, table and FFT plan still cached. Measured in a real run of that order: what stays allocated
+    between the tasks is at most L = 128's declared cached bytes and at least 95 % of them (measured
+    796,292 of 808,960), the job peak covers L = 256's peak plus it (largest first, the old assumption,
+    gave L = 256's peak alone), and every measured task peak (above the interpreter's) is below the job
+    peak."""
     text = """
 name: order
 seed: 1
@@ -230,7 +231,7 @@ gamma_max: 2.0
 stop: dn_final
 ensembles:
   - {dim: 2, L: 128, R: [0.4], samples: 1, stop: gamma_max}
-  - {dim: 2, L: 256, R: [0.2], samples: 1}
+  - {dim: 2, L: 256, R: [0.1], samples: 1}
 """
     job = parse_job(text, REPO)
     r = subprocess.run([sys.executable, "-c", _ORDER_PROBE], input=text, cwd=REPO, capture_output=True,
