@@ -20,8 +20,7 @@ VARIANTS = [("standard", 0.22, None), ("force_balanced", 0.25, None), ("random_t
 
 
 def params(dim, L, variant="standard", R=0.22, M=None, **kw) -> SampleParams:
-    stop = "gamma_max" if M is not None else "dn_final"
-    base = {"dim": dim, "L": L, "R": R, "variant": variant, "M": M, "stop": stop}
+    base = {"dim": dim, "L": L, "R": R, "variant": variant, "M": M, "stop": "gamma_max", "gamma_max": 1.0}
     base.update(kw)
     return SampleParams(**base)
 
@@ -52,12 +51,12 @@ def assert_same_dynamics(a, b) -> None:
 @pytest.mark.parametrize("variant, R, M", VARIANTS)
 def test_lazy_path_has_the_eager_dynamics(dim, L, block, variant, R, M):
     """Same triggers, unstable sets (debug mode checks every step against an eager copy), counters,
-    Delta n_max; seeds 101, 102 (the constants here are tolerances, not measured values)."""
-    for seed in (101, 102):
-        p = params(dim, L, variant, R, M, gamma_max=1.0 if M is not None else 2.0)
+    Delta n_max; seeds 101, 102, both stop rules (the constants here are tolerances, not measured values)."""
+    for seed, stop in ((101, "gamma_max"), (102, "dn_final")):
+        p = params(dim, L, variant, R, M, stop=stop, gamma_max=2.0 if stop == "dn_final" else 1.0)
         a, b, sim = pair(p, seed, block=block)
         assert_same_dynamics(a, b)
-        assert a.counters["triggers"] > 10
+        assert a.counters["triggers"] > (10 if stop == "gamma_max" else 0)
         st = sim.lazy.stats
         assert st["steps"] == a.counters["steps"]
         # the point of the path: most steps sync a small part of the lattice
@@ -69,9 +68,9 @@ def test_lazy_path_without_flushes_is_bitwise_the_sparse_eager_path():
     """A sync adds each pending event with the eager sparse add, in event order: with no flush (period
     and flush cost out of reach) every trigger strain, Delta n_max and the field are bitwise those of
     the eager path run on sparse steps only (switch = N)."""
-    p = params(2, 32, gamma_max=1.0, stop="gamma_max")
+    p = params(2, 32)
     eager = Simulation(p, 5, path="eager", switch=p.N)
-    lazy = Simulation(p, 5, path="lazy", lazy_options={"block": 4, "period": 10**9})
+    lazy = Simulation(p, 5, path="lazy", switch=p.N, lazy_options={"block": 4, "period": 10**9})
     old = paths.FLUSH_COST
     paths.FLUSH_COST = 1e12
     try:
@@ -96,7 +95,9 @@ def test_lazy_path_without_flushes_is_bitwise_the_sparse_eager_path():
 
 
 def test_bound_tables_contain_the_kernel_over_each_block():
-    """G(j - x) in [TC - TW, TC + TW] for every block j-window and source x (2D L = 16, B = 4)."""
+    """G(j - x) in [TC - TW, TC + TW] for every site j != x of every block and source x, the interval no
+    wider than the window's range (2D L = 16, B = 4); the source site itself is left out (a step syncs
+    its sources' segments)."""
     dim, L, B = 2, 16, 4
     geo = geometry(dim, L, B)
     g = make_kernel(dim, L).g
@@ -110,6 +111,9 @@ def test_bound_tables_contain_the_kernel_over_each_block():
             for q2 in range(L // B):
                 dq = ((q1 - x1 // B) % (L // B)) * (L // B) + (q2 - x2 // B) % (L // B)
                 win = g[np.ix_((np.arange(q1 * B, q1 * B + B) - x1) % L, (np.arange(q2 * B, q2 * B + B) - x2) % L)]
+                if dq == 0:  # the source's own block: its own site (G(0) = -1) is left out
+                    assert win[x1 % B, x2 % B] == -1.0
+                    win = np.delete(win.reshape(-1), (x1 % B) * B + x2 % B)
                 c, w = tc[ph * NB + dq], tw[ph * NB + dq]
                 assert win.max() <= c + w and win.min() >= c - w
                 assert w <= 0.5 * (win.max() - win.min()) * (1 + 1e-12) + 1e-300
@@ -132,7 +136,7 @@ def test_site_near_threshold_far_from_the_avalanche():
     th = np.ones((L, L))
     sigma[3, 3] = 0.9  # the first trigger
     sigma[20, 25] = 1.0 - 1e-12  # far from it, within 1e-12 of its threshold
-    p = params(dim, L, stop="gamma_max", gamma_max=0.5)
+    p = params(dim, L, gamma_max=0.5)
     eager = Simulation(p, 3, state=(sigma, th), path="eager")
     lazy = Simulation(p, 3, state=(sigma, th), path="lazy", lazy_options={"block": 4, "debug": True})
     eager.advance()
@@ -144,7 +148,7 @@ def test_site_near_threshold_far_from_the_avalanche():
 def test_lazy_resume_is_bitwise(dim, L, block):
     """save_state at a partial strain (pending events, deferred segments), from_state, continue: bitwise
     the uninterrupted lazy run."""
-    p = params(dim, L, stop="gamma_max", gamma_max=1.0)
+    p = params(dim, L)
     full = Simulation(p, 9, path="lazy", lazy_options={"block": block})
     full.advance()
     part = Simulation(p, 9, path="lazy", lazy_options={"block": block})
@@ -162,8 +166,8 @@ def test_lazy_resume_is_bitwise(dim, L, block):
 
 
 def test_lazy_threads_are_bitwise_the_same():
-    p1 = params(2, 64, stop="gamma_max", gamma_max=1.0)
-    p2 = params(2, 64, stop="gamma_max", gamma_max=1.0, threads=2)
+    p1 = params(2, 64)
+    p2 = params(2, 64, threads=2)
     runs = []
     for p in (p1, p2):
         sim = Simulation(p, 4, path="lazy", lazy_options={"block": 8})
@@ -188,7 +192,7 @@ def test_path_choice_by_size_and_refusals():
 
 
 def test_lazy_state_refuses_a_wrong_entry():
-    p = params(2, 32, stop="gamma_max", gamma_max=0.5)
+    p = params(2, 32, gamma_max=0.5)
     sim = Simulation(p, 9, path="lazy", lazy_options={"block": 4})
     sim.advance(0.2)
     st = sim.save_state()

@@ -80,7 +80,9 @@ def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
     source phase p = x mod b (per axis) and the block offset dq = q - x // b (mod m), so that
     G(j - x) in [TC - TW, TC + TW] for every j of the block; contiguous in dq for each phase. Index
     ((p0 b1 + p1) b2 + p2) NB + (dq0 m1 + dq1) m2 + dq2. TW is rounded up (one ulp of TC + TW on top)
-    so that the interval holds in floating point too."""
+    so that the interval holds in floating point too. The window of the source's own block (dq = 0)
+    leaves the source site out (G(0) = -1 would make the whole block's range 0.57 wide in 2D instead of
+    0.14): a step syncs the segments of its own sites (sync_sources), so the table bounds the others."""
     n = (geo.n0, geo.n1, geo.n2)
     b = (geo.b0, geo.b1, geo.b2)
     m = (geo.m0, geo.m1, geo.m2)
@@ -89,6 +91,7 @@ def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
     ext = []
     for sign in (1.0, -1.0):  # box max of G, then of -G (the box min)
         a = sign * g3
+        a[0, 0, 0] = -np.inf  # the source itself is left out: a step syncs its sources' segments
         for ax in range(3):  # box max over [o, o + b) on each axis in turn (periodic)
             acc = a.copy()
             for t in range(1, b[ax]):
@@ -237,12 +240,9 @@ def _segment_stats(s, th, tu, b2, r, gamma, unstable, pos, do_scan):
         j = base + t
         v = s[j]
         tj = tu if tu > 0.0 else th[j]
-        if tj - v < um:
-            um = tj - v
-        if tj + v < lm:
-            lm = tj + v
-        if abs(v) > sm:
-            sm = abs(v)
+        um = min(um, tj - v)
+        lm = min(lm, tj + v)
+        sm = max(sm, abs(v))
         x = v + gamma
         if tj - x < mm:
             mm = tj - x
@@ -360,16 +360,46 @@ def sync_segments(s, th, tu, g, geo, z_w, Ef, E, fail, nf, failb, nb, gamma, uns
 
 
 @numba.njit(cache=True, nogil=True)
+def sync_sources(s, th, tu, g, geo, z_w, Ef, E, sites, k):
+    """Sync the segments of sites[:k] (this step's sources: the tables leave a source's own site out),
+    re-key their blocks; returns the sum of their pending events."""
+    z = LazyArrays(*z_w)
+    dummy = np.zeros(1, dtype=np.int64)
+    pend = 0
+    for i in range(k):
+        r = sites[i] // geo.b2
+        if z.eb[r] != E:
+            pend += E - z.eb[r]
+            b = _block_of_segment(geo, r)
+            _sync_segment(s, th, tu, g, geo, z, Ef, E, r, b, 0.0, dummy, 0, False)
+            _rekey(geo, z, b)
+    return pend
+
+
+@numba.njit(cache=True, nogil=True)
 def all_stats(s, th, tu, geo, z_w, E, src):
     """Every segment exact at E, S = V = 0 (after a reset or a flush), s = src first (a flush's copy of
     sf, fused with the stats pass; src may be s)."""
     z = LazyArrays(*z_w)
-    dummy = np.zeros(1, dtype=np.int64)
     b2 = geo.b2
     for r in range(z.eb.size):
-        for j in range(r * b2, r * b2 + b2):
-            s[j] = src[j]
-        um, lm, sm, mm, mj, _ = _segment_stats(s, th, tu, geo.b2, r, 0.0, dummy, 0, False)
+        um = np.inf
+        lm = np.inf
+        sm = 0.0
+        if tu > 0.0:
+            for j in range(r * b2, r * b2 + b2):
+                v = src[j]
+                s[j] = v
+                um = min(um, tu - v)
+                lm = min(lm, tu + v)
+                sm = max(sm, abs(v))
+        else:
+            for j in range(r * b2, r * b2 + b2):
+                v = src[j]
+                s[j] = v
+                um = min(um, th[j] - v)
+                lm = min(lm, th[j] + v)
+                sm = max(sm, abs(v))
         z.umin[r] = um
         z.lmin[r] = lm
         z.smax[r] = sm
@@ -403,7 +433,7 @@ def fold_thresholds(s, th, sites, k, geo, z_w):
 
 
 @numba.njit(cache=True, nogil=True)
-def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb):
+def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb, blb):
     """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties, syncing only the
     segments that can hold it (module docstring), best first: the segment of the smallest lower bound,
     then the candidates (lower bound <= its exact minimum) in increasing order of their lower bounds
@@ -413,8 +443,9 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb):
     nseg = geo.b0 * geo.b1
     best = np.inf
     b1 = 0
-    for b in range(z.S.size):
+    for b in range(z.S.size):  # every block's lower bound once (blb), its minimum
         lb = z.keyU[b] - z.S[b] - z.V[b] - 2.0 * _slack(E, Ef, z.smaxb[b], thmax, gamma, z.V[b], A)
+        blb[b] = lb
         if lb < best:
             best = lb
             b1 = b
@@ -435,12 +466,13 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb):
         pend += E - z.eb[r1]
     m1, j1, _ = _sync_segment(s, th, tu, g, geo, z, Ef, E, r1, b1, gamma, dummy, 0, False)
     _rekey(geo, z, b1)
+    blb[b1] = -np.inf  # its other segments are looked at below
     nc = 0
     for b in range(z.S.size):
-        Sb = z.S[b]
-        Vb = z.V[b]
-        sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Vb, A)
-        if z.keyU[b] - Sb - Vb - 2.0 * sl - gamma <= m1:
+        if blb[b] - gamma <= m1:
+            Sb = z.S[b]
+            Vb = z.V[b]
+            sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Vb, A)
             for a in range(nseg):
                 r = _segment(geo, b, a)
                 lb = z.umin[r] - (Sb - z.su[r]) - (Vb - z.sv[r]) - sl - gamma

@@ -55,7 +55,7 @@ class LazyField:
         if bound_scale != 1.0:  # tests plant a wrong bound with it
             tw = tw * bound_scale
         self.sf = s.copy()
-        cap = max(64, 2 * self.period)
+        cap = max(64, min(2 * self.period, N))  # grown when a step needs more (_grow)
         z = {"ev_site": np.zeros(cap, dtype=np.int64), "ev_c": np.zeros((3, cap), dtype=np.int64),
              "ev_d": np.zeros(cap), "TC": tc, "TW": tw}
         z.update({a: np.zeros(self.NB) for a in self._BLOCK})
@@ -66,6 +66,7 @@ class LazyField:
         self.fail = np.zeros(self.NS, dtype=np.int64)
         self.failb = np.zeros(self.NB, dtype=np.int64)
         self.candlb = np.zeros(self.NS)
+        self.blb = np.zeros(self.NB)
         self.E = 0
         self.Ef = 0
         self.thmax = float(th.max())
@@ -102,6 +103,8 @@ class LazyField:
             return self.flush(th, gamma, unstable)
         z = self.z
         lazy.add_bounds(z.ev_c, z.ev_d, lo, hi, self.geo, z.TC, z.TW, z.S, z.V)
+        self.work += self.B * lazy.sync_sources(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef,
+                                                self.E, sites, k)
         nf, nb, pend = lazy.failing_segments(self.geo, self._z_w, self.E, self.Ef, gamma, self.thmax,
                                              self.pend_abs, self.fail, self.failb)
         self.work += pend * self.B
@@ -120,7 +123,7 @@ class LazyField:
         """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties."""
         self._tu = self.prop.uniform_threshold
         i, x, synced, pend = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef, self.E,
-                                          gamma, self.thmax, self.pend_abs, self.fail, self.candlb)
+                                          gamma, self.thmax, self.pend_abs, self.fail, self.candlb, self.blb)
         self.stats["triggers"] += 1
         self.stats["trigger_synced"] += synced
         self.stats["trigger_sync_events"] += pend
