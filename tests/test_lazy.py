@@ -114,9 +114,9 @@ def test_bound_tables_contain_the_kernel_over_each_block():
                 if dq == 0:  # the source's own block: its own site (G(0) = -1) is left out
                     assert win[x1 % B, x2 % B] == -1.0
                     win = np.delete(win.reshape(-1), (x1 % B) * B + x2 % B)
-                c, w = tc[ph * NB + dq], tw[ph * NB + dq]
+                c, w = float(tc[ph * NB + dq]), float(tw[ph * NB + dq])  # float32 tables, float64 sums
                 assert win.max() <= c + w and win.min() >= c - w
-                assert w <= 0.5 * (win.max() - win.min()) * (1 + 1e-12) + 1e-300
+                assert w <= 0.5 * (win.max() - win.min()) * (1 + 1e-6) + 1e-7 * abs(c)
 
 
 def test_halved_bound_is_caught():

@@ -75,7 +75,7 @@ def geometry(dim: int, L: int, B: int) -> Geometry:
 
 
 def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
-    """(TC, TW), flat: the midrange and the half-range of G over the window of block q seen from a unit
+    """(TC, TW), flat float32: the midrange and the half-range of G over the window of block q seen from a unit
     event at x, TC = (max + min) / 2, TW = (max - min) / 2 of G(b dq - p + t) over t in the box, for the
     source phase p = x mod b (per axis) and the block offset dq = q - x // b (mod m), so that
     G(j - x) in [TC - TW, TC + TW] for every j of the block; contiguous in dq for each phase. Index
@@ -103,8 +103,28 @@ def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
     hi, lo = ext
     tc = 0.5 * (hi + lo)
     tw = 0.5 * (hi - lo)
-    tw = np.nextafter(tw + np.spacing(np.abs(tc) + tw), np.inf)
-    return tc, tw
+    tw = tw + np.spacing(np.abs(tc) + tw)  # the rounding of the two lines above
+    # float32 (half the memory traffic of the bound updates, which read both tables for every block and
+    # event): TC rounded to nearest, TW widened by that rounding and rounded up
+    tc32 = tc.astype(np.float32)
+    w = tw + np.abs(tc - tc32.astype(np.float64))
+    tw32 = w.astype(np.float32)
+    low = tw32.astype(np.float64) < w
+    tw32[low] = np.nextafter(tw32[low], np.float32(np.inf))
+    return tc32, tw32
+
+
+def segment_maps(geo: Geometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(seg0, segoff, segblk): segment a of block b is seg0[b] + segoff[a]; segblk[r] the block of r."""
+    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
+    q0, q1, q2 = np.meshgrid(np.arange(m0), np.arange(m1), np.arange(m2), indexing="ij")
+    seg0 = (((q0 * b0) * n1 + q1 * b1) * m2 + q2).reshape(-1).astype(np.int64)
+    a0, a1 = np.meshgrid(np.arange(b0), np.arange(b1), indexing="ij")
+    segoff = ((a0 * n1 + a1) * m2).reshape(-1).astype(np.int64)
+    segblk = np.empty(n0 * n1 * m2, dtype=np.int64)
+    for a in segoff:
+        segblk[seg0 + a] = np.arange(seg0.size)
+    return seg0, segoff, segblk
 
 
 # ---- numba loops ---------------------------------------------------------------------------------------
@@ -113,28 +133,6 @@ def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
 @numba.njit(cache=True, nogil=True, inline="always")
 def _slack(E, Ef, smax, thmax, gamma, V, A):
     return _U4 * (E - Ef + 4.0) * (smax + thmax + abs(gamma) + V + A)
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _block_of_segment(geo, r):
-    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
-    row = r // m2
-    q2 = r - row * m2
-    i0 = row // n1
-    i1 = row - i0 * n1
-    return ((i0 // b0) * m1 + i1 // b1) * m2 + q2
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _segment(geo, b, a):
-    """The a-th segment (a < b0 b1) of block b."""
-    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
-    q0 = b // (m1 * m2)
-    q1 = (b // m2) % m1
-    q2 = b % m2
-    a0 = a // b1
-    a1 = a - a0 * b1
-    return ((q0 * b0 + a0) * n1 + q1 * b1 + a1) * m2 + q2
 
 
 @numba.njit(cache=True, nogil=True)
@@ -260,6 +258,8 @@ class LazyArrays(NamedTuple):
     TC, TW          bound_tables
     S, V, keyU, keyD, smaxb    per block (module docstring)
     eb, umin, lmin, smax, su, sv   per segment
+    seg0, segoff, segblk   the segments of block b: seg0[b] + segoff[a], a < b0 b1; the block of each
+                    segment (segment_maps: the index arithmetic once, not in the loops)
     """
 
     ev_site: np.ndarray
@@ -278,6 +278,9 @@ class LazyArrays(NamedTuple):
     smax: np.ndarray
     su: np.ndarray
     sv: np.ndarray
+    seg0: np.ndarray
+    segoff: np.ndarray
+    segblk: np.ndarray
 
 
 @numba.njit(cache=True, nogil=True)
@@ -301,7 +304,7 @@ def _rekey(geo, z, b):
     kd = np.inf
     sm = 0.0
     for a in range(geo.b0 * geo.b1):
-        r = _segment(geo, b, a)
+        r = z.seg0[b] + z.segoff[a]
         a_ = z.umin[r] + z.su[r] + z.sv[r]
         if a_ < ku:
             ku = a_
@@ -331,7 +334,7 @@ def failing_segments(geo, z_w, E, Ef, gamma, thmax, A, fail, failb):
         if z.keyU[b] - Sb - Vb - 2.0 * sl - gamma <= 0.0 or z.keyD[b] + Sb - Vb - 2.0 * sl + gamma <= 0.0:
             n0 = nf
             for a in range(geo.b0 * geo.b1):
-                r = _segment(geo, b, a)
+                r = z.seg0[b] + z.segoff[a]
                 ds = Sb - z.su[r]
                 dw = Vb - z.sv[r]
                 if (z.umin[r] - ds - dw - sl - gamma <= 0.0
@@ -352,7 +355,7 @@ def sync_segments(s, th, tu, g, geo, z_w, Ef, E, fail, nf, failb, nb, gamma, uns
     z = LazyArrays(*z_w)
     for i in range(nf):
         r = fail[i]
-        _, _, pos = _sync_segment(s, th, tu, g, geo, z, Ef, E, r, _block_of_segment(geo, r), gamma, unstable,
+        _, _, pos = _sync_segment(s, th, tu, g, geo, z, Ef, E, r, z.segblk[r], gamma, unstable,
                                   pos, do_scan)
     for i in range(nb):
         _rekey(geo, z, failb[i])
@@ -370,7 +373,7 @@ def sync_sources(s, th, tu, g, geo, z_w, Ef, E, sites, k):
         r = sites[i] // geo.b2
         if z.eb[r] != E:
             pend += E - z.eb[r]
-            b = _block_of_segment(geo, r)
+            b = z.segblk[r]
             _sync_segment(s, th, tu, g, geo, z, Ef, E, r, b, 0.0, dummy, 0, False)
             _rekey(geo, z, b)
     return pend
@@ -420,7 +423,7 @@ def fold_thresholds(s, th, sites, k, geo, z_w):
     for i in range(k):
         j = sites[i]
         r = j // b2
-        b = _block_of_segment(geo, r)
+        b = z.segblk[r]
         t = th[j]
         if t - s[j] < z.umin[r]:
             z.umin[r] = t - s[j]
@@ -450,10 +453,10 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb, blb):
             best = lb
             b1 = b
     sl = _slack(E, Ef, z.smaxb[b1], thmax, gamma, z.V[b1], A)
-    r1 = _segment(geo, b1, 0)
+    r1 = z.seg0[b1]
     best = np.inf
     for a in range(nseg):
-        r = _segment(geo, b1, a)
+        r = z.seg0[b1] + z.segoff[a]
         lb = z.umin[r] - (z.S[b1] - z.su[r]) - (z.V[b1] - z.sv[r]) - sl
         if lb < best:
             best = lb
@@ -474,7 +477,7 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb, blb):
             Vb = z.V[b]
             sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Vb, A)
             for a in range(nseg):
-                r = _segment(geo, b, a)
+                r = z.seg0[b] + z.segoff[a]
                 lb = z.umin[r] - (Sb - z.su[r]) - (Vb - z.sv[r]) - sl - gamma
                 if r != r1 and lb <= m1:
                     cand[nc] = r
@@ -486,7 +489,7 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb, blb):
         if candlb[order[i]] > bm:
             break
         r = cand[order[i]]
-        b = _block_of_segment(geo, r)
+        b = z.segblk[r]
         if z.eb[r] != E:
             synced += 1
             pend += E - z.eb[r]

@@ -61,6 +61,7 @@ class LazyField:
         z.update({a: np.zeros(self.NB) for a in self._BLOCK})
         z.update({a: np.zeros(self.NS) for a in self._SEGMENT})
         z["eb"] = np.zeros(self.NS, dtype=np.int64)
+        z["seg0"], z["segoff"], z["segblk"] = lazy.segment_maps(self.geo)
         self.z = lazy.LazyArrays(**z)
         self._z_w = wire(self.z)
         self.fail = np.zeros(self.NS, dtype=np.int64)
@@ -216,9 +217,7 @@ class LazyField:
         if not np.any(sel):
             return
         r = seg[sel]
-        b = np.array([_block(self.geo, int(x)) for x in np.unique(r)])
-        blk = dict(zip(np.unique(r).tolist(), b.tolist()))
-        bj = np.array([blk[x] for x in r.tolist()])
+        bj = z.segblk[r]
         move = self.eager[sel] - self.s[sel]
         tol = 1e-12
         ds, dw = z.S[bj] - z.su[r], z.V[bj] - z.sv[r]
@@ -264,11 +263,3 @@ class LazyField:
         self._grow(0, max(z.ev_site.size, n))
         lazy.add_events(self.z.ev_site, self.z.ev_c, self.z.ev_d, 0, sites.astype(np.int64), d.astype(np.float64),
                         n, self.geo)
-
-
-def _block(geo: lazy.Geometry, r: int) -> int:
-    """The block of segment r (lazy._block_of_segment, in Python)."""
-    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
-    row, q2 = divmod(r, m2)
-    i0, i1 = divmod(row, n1)
-    return ((i0 // b0) * m1 + i1 // b1) * m2 + q2
