@@ -439,9 +439,10 @@ def fold_thresholds(s, th, sites, k, geo, z_w):
 def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb, blb):
     """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties, syncing only the
     segments that can hold it (module docstring), best first: the segment of the smallest lower bound,
-    then the candidates (lower bound <= its exact minimum) in increasing order of their lower bounds
-    until the next one's bound exceeds the smallest exact margin found. Returns (i*, its margin, the
-    segments synced, the sum of their pending events)."""
+    then the candidate blocks (lower bound <= its exact minimum) in increasing order of their lower
+    bounds until the next one's bound exceeds the smallest exact margin found, and in each the segments
+    whose bound does not. Returns (i*, its margin, the segments synced, the sum of their pending events,
+    the candidate blocks)."""
     z = LazyArrays(*z_w)
     nseg = geo.b0 * geo.b1
     best = np.inf
@@ -471,31 +472,30 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb, blb):
     _rekey(geo, z, b1)
     blb[b1] = -np.inf  # its other segments are looked at below
     nc = 0
-    for b in range(z.S.size):
+    for b in range(z.S.size):  # the candidate blocks, then best first by their lower bounds
         if blb[b] - gamma <= m1:
-            Sb = z.S[b]
-            Vb = z.V[b]
-            sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Vb, A)
-            for a in range(nseg):
-                r = z.seg0[b] + z.segoff[a]
-                lb = z.umin[r] - (Sb - z.su[r]) - (Vb - z.sv[r]) - sl - gamma
-                if r != r1 and lb <= m1:
-                    cand[nc] = r
-                    candlb[nc] = lb
-                    nc += 1
-    bi, bm = j1, m1
+            cand[nc] = b
+            candlb[nc] = blb[b]
+            nc += 1
     order = np.argsort(candlb[:nc], kind="mergesort")
+    bi, bm = j1, m1
     for i in range(nc):
-        if candlb[order[i]] > bm:
+        b = cand[order[i]]
+        if blb[b] - gamma > bm:
             break
-        r = cand[order[i]]
-        b = z.segblk[r]
-        if z.eb[r] != E:
-            synced += 1
-            pend += E - z.eb[r]
-        mm, mj, _ = _sync_segment(s, th, tu, g, geo, z, Ef, E, r, b, gamma, dummy, 0, False)
+        Sb = z.S[b]
+        Vb = z.V[b]
+        sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Vb, A)
+        for a in range(nseg):
+            r = z.seg0[b] + z.segoff[a]
+            if r == r1 or z.umin[r] - (Sb - z.su[r]) - (Vb - z.sv[r]) - sl - gamma > bm:
+                continue
+            if z.eb[r] != E:
+                synced += 1
+                pend += E - z.eb[r]
+            mm, mj, _ = _sync_segment(s, th, tu, g, geo, z, Ef, E, r, b, gamma, dummy, 0, False)
+            if mm < bm or (mm == bm and mj < bi):
+                bm = mm
+                bi = mj
         _rekey(geo, z, b)
-        if mm < bm or (mm == bm and mj < bi):
-            bm = mm
-            bi = mj
-    return bi, bm, synced, pend
+    return bi, bm, synced, pend, nc

@@ -76,7 +76,7 @@ class LazyField:
         self.pend_abs = 0.0  # sum |d| of the pending events (the slack's bound on |S|)
         self.work = 0  # site adds of the syncs since the last flush (the flush rule)
         self.stats = dict.fromkeys(("steps", "flushes", "synced", "sync_events", "trigger_synced",
-                                    "trigger_sync_events", "triggers"), 0)
+                                    "trigger_sync_events", "trigger_candidates", "triggers"), 0)
         self.debug = bool(debug)
         self.eager = s.copy() if debug else None
         self._tu = prop.uniform_threshold
@@ -123,11 +123,12 @@ class LazyField:
     def next_trigger(self, th: np.ndarray, gamma: float) -> tuple[int, float]:
         """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties."""
         self._tu = self.prop.uniform_threshold
-        i, x, synced, pend = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef, self.E,
+        i, x, synced, pend, nc = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef, self.E,
                                           gamma, self.thmax, self.pend_abs, self.fail, self.candlb, self.blb)
         self.stats["triggers"] += 1
         self.stats["trigger_synced"] += synced
         self.stats["trigger_sync_events"] += pend
+        self.stats["trigger_candidates"] += nc
         self.work += pend * self.B
         if self.debug:
             m = th - (self.eager + gamma)
