@@ -19,7 +19,7 @@ from typing import Any
 EAGER, LAZY = "eager", "lazy"
 PATHS = (EAGER, LAZY)
 # From these sizes on the lazy path is the default (the measured switch: benchmarks/lazy_engine.py).
-LAZY_MIN_L = {2: 512, 3: 64}
+LAZY_MIN_L = {2: 1024, 3: 48}
 BLOCK_SIDE = {2: 16, 3: 4}  # bounds per block of BLOCK_SIDE^D sites, syncs per row of BLOCK_SIDE sites
 # A flush at the latest every N / PERIOD_DIV events.
 PERIOD_DIV = 512
