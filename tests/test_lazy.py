@@ -182,7 +182,7 @@ def test_path_choice_by_size_and_refusals():
     assert choose_path(params(2, 256)) == "eager"
     assert choose_path(params(2, paths.LAZY_MIN_L[2])) == "lazy"
     assert choose_path(params(3, paths.LAZY_MIN_L[3])) == "lazy"
-    assert choose_path(params(2, paths.LAZY_MIN_L[2], precision="float32")) == "eager"
+    assert choose_path(params(3, paths.LAZY_MIN_L[3], precision="float32")) == "eager"
     with pytest.raises(ValueError, match="float64 only"):
         choose_path(params(2, 64, precision="float32"), "lazy")
     with pytest.raises(ValueError, match="path must be"):
