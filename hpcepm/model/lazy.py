@@ -190,45 +190,38 @@ def add_bounds(ev_c, ev_d, e_lo, e_hi, geo, TC, TW, S, V):
 @numba.njit(cache=True, nogil=True)
 def _add_events(s, g, geo, r, ev_c, ev_d, e_lo, e_hi):
     """s_j += d_e G(j - x_e) on the b2 sites of segment r, events e_lo .. e_hi - 1 in order (sparse._add's
-    operation, so that without flushes the field is bitwise the eager sparse path's). The b2 sums are
-    kept in a local array (the same operations in the same order): the kernel reads of successive events
-    then overlap instead of waiting on the stores to s (measured 42 against 50 ns per event at 2D
-    L = 2048 with events far apart)."""
+    operation, so that without flushes the field is bitwise the eager sparse path's)."""
     n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
-    if e_lo >= e_hi:
-        return
     row = r // m2
     q2 = r - row * m2
     i0 = row // n1
     i1 = row - i0 * n1
     base = r * b2
     o2 = q2 * b2
-    acc = np.empty(b2)
-    for t in range(b2):
-        acc[t] = s[base + t]
     for e in range(e_lo, e_hi):
         dv = ev_d[e]
-        g0 = i0 - ev_c[0, e]
+        x0 = ev_c[0, e]
+        x1 = ev_c[1, e]
+        x2 = ev_c[2, e]
+        g0 = i0 - x0
         if g0 < 0:
             g0 += n0
-        g1 = i1 - ev_c[1, e]
+        g1 = i1 - x1
         if g1 < 0:
             g1 += n1
-        c = o2 - ev_c[2, e]
+        c = o2 - x2
         if c < 0:
             c += n2
         gr = (g0 * n1 + g1) * n2 + c
         h = n2 - c
         if h >= b2:
             for t in range(b2):
-                acc[t] += dv * g[gr + t]
+                s[base + t] += dv * g[gr + t]
         else:
             for t in range(h):
-                acc[t] += dv * g[gr + t]
+                s[base + t] += dv * g[gr + t]
             for t in range(h, b2):
-                acc[t] += dv * g[gr + t - n2]
-    for t in range(b2):
-        s[base + t] = acc[t]
+                s[base + t] += dv * g[gr + t - n2]
 
 
 @numba.njit(cache=True, nogil=True)
