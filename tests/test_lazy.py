@@ -8,7 +8,7 @@ import pytest
 
 from hpcepm.model import paths
 from hpcepm.model.engine import Simulation, choose_path
-from hpcepm.model.lazy import bound_tables, geometry
+from hpcepm.model.lazy import bound_tables, geometry, near_tables
 from hpcepm.model.lazyfield import LazyBoundViolation
 from hpcepm.model.kernel import make_kernel
 from hpcepm.model.sample import SampleParams
@@ -95,28 +95,45 @@ def test_lazy_path_without_flushes_is_bitwise_the_sparse_eager_path():
 
 
 def test_bound_tables_contain_the_kernel_over_each_block():
-    """G(j - x) in [TC - TW, TC + TW] for every site j != x of every block and source x, the interval no
-    wider than the window's range (2D L = 16, B = 4); the source site itself is left out (a step syncs
-    its sources' segments)."""
-    dim, L, B = 2, 16, 4
+    """Far field: G(j - x) in [TC - TW, TC + TW] for every site j of every block beyond the 3 x 3 blocks
+    around the source's, the interval no wider than the window's range; near field: the same per
+    segment (one row of B sites) of those 9 blocks, the source site itself left out (a step syncs its
+    sources' segments), and TC = TW = 0 on the near blocks. 2D L = 24, B = 4."""
+    dim, L, B = 2, 24, 4
+    m = L // B
     geo = geometry(dim, L, B)
     g = make_kernel(dim, L).g
     tc, tw = bound_tables(g, geo)
-    NB = (L // B) ** 2
+    nc, nw = near_tables(g, geo)
+    NB = m * m
     rng = np.random.default_rng(3)
+    near_checked = 0
     for x in rng.choice(L * L, size=12, replace=False):
         x1, x2 = divmod(int(x), L)
         ph = (x1 % B) * B + (x2 % B)
-        for q1 in range(L // B):
-            for q2 in range(L // B):
-                dq = ((q1 - x1 // B) % (L // B)) * (L // B) + (q2 - x2 // B) % (L // B)
-                win = g[np.ix_((np.arange(q1 * B, q1 * B + B) - x1) % L, (np.arange(q2 * B, q2 * B + B) - x2) % L)]
-                if dq == 0:  # the source's own block: its own site (G(0) = -1) is left out
-                    assert win[x1 % B, x2 % B] == -1.0
-                    win = np.delete(win.reshape(-1), (x1 % B) * B + x2 % B)
-                c, w = float(tc[ph * NB + dq]), float(tw[ph * NB + dq])  # float32 tables, float64 sums
+        for q1 in range(m):
+            for q2 in range(m):
+                d1, d2 = (q1 - x1 // B) % m, (q2 - x2 // B) % m
+                c, w = float(tc[ph * NB + d1 * m + d2]), float(tw[ph * NB + d1 * m + d2])  # float32 tables
+                rows = (np.arange(q1 * B, q1 * B + B) - x1) % L
+                win = g[np.ix_(rows, (np.arange(q2 * B, q2 * B + B) - x2) % L)]
+                if d1 in (0, 1, m - 1) and d2 in (0, 1, m - 1):
+                    assert c == 0.0 and w == 0.0
+                    s1, s2 = (d1 + 1) % m - 1, (d2 + 1) % m - 1  # -1, 0, 1
+                    for a in range(B):
+                        row = win[a].copy()
+                        if s1 == 0 and s2 == 0 and a == x1 % B:
+                            assert row[x2 % B] == -1.0
+                            row = np.delete(row, x2 % B)
+                        i = ph * 27 * B + (9 + (s1 + 1) * 3 + s2 + 1) * B + a
+                        cn, wn = float(nc[i]), float(nw[i])
+                        assert row.max() <= cn + wn and row.min() >= cn - wn
+                        assert wn <= 0.5 * (row.max() - row.min()) * (1 + 1e-6) + 1e-7 * abs(cn) + 1e-300
+                        near_checked += 1
+                    continue
                 assert win.max() <= c + w and win.min() >= c - w
                 assert w <= 0.5 * (win.max() - win.min()) * (1 + 1e-6) + 1e-7 * abs(c)
+    assert near_checked == 12 * 9 * B
 
 
 def test_halved_bound_is_caught():

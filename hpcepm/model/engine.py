@@ -518,7 +518,9 @@ def warm_up() -> None:
                 for switch in (0, p.N):
                     Simulation(p, 0, switch=switch).advance()
                 if precision == "float64":
-                    Simulation(p, 0, path="lazy", lazy_options={"block": 2}).advance()
+                    p6 = SampleParams(dim=dim, L=6, R=0.3, variant=v.name, M=0.9 if v.uses_M else None,
+                                      gamma_max=0.5, dgamma=0.5)
+                    Simulation(p6, 0, path="lazy", lazy_options={"block": 2}).advance()
 
 
 __all__ = ["COUNTERS", "DrawBuffer", "Simulation", "run", "task_streams", "warm_up"]

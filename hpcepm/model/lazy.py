@@ -78,7 +78,8 @@ def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
     """(TC, TW), flat float32: the midrange and the half-range of G over the window of block q seen from a unit
     event at x, TC = (max + min) / 2, TW = (max - min) / 2 of G(b dq - p + t) over t in the box, for the
     source phase p = x mod b (per axis) and the block offset dq = q - x // b (mod m), so that
-    G(j - x) in [TC - TW, TC + TW] for every j of the block; contiguous in dq for each phase. Index
+    G(j - x) in [TC - TW, TC + TW] for every j of the block, 0 for the near blocks (dq in {-1, 0, 1}^D,
+    bounded per segment by near_tables); contiguous in dq for each phase. Index
     ((p0 b1 + p1) b2 + p2) NB + (dq0 m1 + dq1) m2 + dq2. TW is rounded up (one ulp of TC + TW on top)
     so that the interval holds in floating point too. The window of the source's own block (dq = 0)
     leaves the source site out (G(0) = -1 would make the whole block's range 0.57 wide in 2D instead of
@@ -104,6 +105,19 @@ def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
     tc = 0.5 * (hi + lo)
     tw = 0.5 * (hi - lo)
     tw = tw + np.spacing(np.abs(tc) + tw)  # the rounding of the two lines above
+    # the blocks at offsets dq in {-1, 0, 1}^D get the per-segment near tables instead (near_tables)
+    near = np.ones((b[0], b[1], b[2], m[0], m[1], m[2]), dtype=bool)
+    for ax in range(3):
+        sel = np.zeros(m[ax], dtype=bool)
+        sel[[0, 1 % m[ax], -1]] = True
+        if ax == 0 and n[0] == 1:
+            sel[:] = True
+        shape = [1] * 6
+        shape[3 + ax] = m[ax]
+        near &= sel.reshape(shape)
+    near = near.reshape(-1)
+    tc[near] = 0.0
+    tw[near] = 0.0
     # float32 (half the memory traffic of the bound updates, which read both tables for every block and
     # event): TC rounded to nearest, TW widened by that rounding and rounded up
     tc32 = tc.astype(np.float32)
@@ -111,6 +125,38 @@ def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
     tw32 = w.astype(np.float32)
     low = tw32.astype(np.float64) < w
     tw32[low] = np.nextafter(tw32[low], np.float32(np.inf))
+    return tc32, tw32
+
+
+def near_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
+    """(NC, NW), flat float32: the midrange and half-range of G over segment a (< b0 b1) of the block at
+    offset dq in {-1, 0, 1}^3 (2D: dq0 = 0) from the source's block, for the source phase p, the source
+    site itself left out: the near field bounded per segment rather than per block. Index
+    ((p0 b1 + p1) b2 + p2) 27 nseg + ((dq0 + 1) 9 + (dq1 + 1) 3 + dq2 + 1) nseg + a, nseg = b0 b1."""
+    n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
+    g3 = np.asarray(g, dtype=np.float64).reshape(n0, n1, n2)
+    nseg = b0 * b1
+    p0, p1, p2, d0, d1, d2, a0, a1, t = np.meshgrid(
+        np.arange(b0), np.arange(b1), np.arange(b2), np.arange(-1, 2), np.arange(-1, 2), np.arange(-1, 2),
+        np.arange(b0), np.arange(b1), np.arange(b2), indexing="ij", sparse=True)
+    r0 = d0 * b0 + a0 - p0
+    r1 = d1 * b1 + a1 - p1
+    r2 = d2 * b2 + t - p2
+    val = g3[r0 % n0, r1 % n1, r2 % n2]
+    self_site = (r0 == 0) & (r1 == 0) & (r2 == 0)
+    if n0 == 1:  # 2D: the lattice has one x-plane, dq0 = -1, 1 are not other blocks
+        val = np.where(np.arange(-1, 2)[None, None, None, :, None, None, None, None, None] == 0, val, 0.0)
+    hi = np.where(self_site, -np.inf, val).max(axis=-1)
+    lo = np.where(self_site, np.inf, val).min(axis=-1)
+    tc = 0.5 * (hi + lo)
+    tw = 0.5 * (hi - lo)
+    tw = tw + np.spacing(np.abs(tc) + tw)
+    tc32 = tc.astype(np.float32).reshape(-1)
+    w = (tw + np.abs(tc - tc.astype(np.float32).astype(np.float64))).reshape(-1)
+    tw32 = w.astype(np.float32)
+    low = tw32.astype(np.float64) < w
+    tw32[low] = np.nextafter(tw32[low], np.float32(np.inf))
+    assert tc32.size == b0 * b1 * b2 * 27 * nseg
     return tc32, tw32
 
 
@@ -154,10 +200,14 @@ def add_events(ev_site, ev_c, ev_d, lo, sites, d, k, geo):
 
 
 @numba.njit(cache=True, nogil=True)
-def add_bounds(ev_c, ev_d, e_lo, e_hi, geo, TC, TW, S, V):
-    """S += d_e TC, V += |d_e| TW of every block for the events e_lo .. e_hi - 1 (module docstring)."""
+def add_bounds(ev_c, ev_d, e_lo, e_hi, geo, z_w):
+    """S += d_e TC, V += |d_e| TW of every block (far field), nS += d_e NC, nV += |d_e| NW of every
+    segment of the near blocks (their keys lowered to match) for the events e_lo .. e_hi - 1."""
+    z = LazyArrays(*z_w)
+    TC, TW, S, V = z.TC, z.TW, z.S, z.V
     n0, n1, n2, b0, b1, b2, m0, m1, m2 = geo
     NB = m0 * m1 * m2
+    nseg = b0 * b1
     for e in range(e_lo, e_hi):
         dv = ev_d[e]
         x0 = ev_c[0, e]
@@ -185,6 +235,25 @@ def add_bounds(ev_c, ev_d, e_lo, e_hi, geo, TC, TW, S, V):
                 for t in range(qx2):
                     S[bb + t] += dv * TC[bt + h + t]
                     V[bb + t] += a * TW[bt + h + t]
+        nph = ((p0 * b1 + p1) * b2 + p2) * 27 * nseg
+        for d0 in range(-1, 2) if m0 > 1 else range(0, 1):
+            q0 = (qx0 + d0) % m0
+            for d1 in range(-1, 2):
+                q1 = (qx1 + d1) % m1
+                for d2 in range(-1, 2):
+                    q2 = (qx2 + d2) % m2
+                    b = (q0 * m1 + q1) * m2 + q2
+                    nt = nph + ((d0 + 1) * 9 + (d1 + 1) * 3 + d2 + 1) * nseg
+                    ku = z.keyU[b]
+                    kd = z.keyD[b]
+                    for aa in range(nseg):
+                        r = z.seg0[b] + z.segoff[aa]
+                        z.nS[r] += dv * z.NC[nt + aa]
+                        z.nV[r] += a * z.NW[nt + aa]
+                        ku = min(ku, z.umin[r] + z.su[r] + z.sv[r] - z.nS[r] - z.nV[r])
+                        kd = min(kd, z.lmin[r] - z.su[r] + z.sv[r] + z.nS[r] - z.nV[r])
+                    z.keyU[b] = ku
+                    z.keyD[b] = kd
 
 
 @numba.njit(cache=True, nogil=True)
@@ -255,9 +324,9 @@ class LazyArrays(NamedTuple):
     """The lazy path's arrays (lazyfield.LazyField holds them; a record, records.py).
 
     ev_site, ev_d   the events since the last flush (int64, float64), ev_c their (x0, x1, x2) (3 x cap)
-    TC, TW          bound_tables
+    TC, TW          bound_tables (the far field, per block); NC, NW near_tables (per segment)
     S, V, keyU, keyD, smaxb    per block (module docstring)
-    eb, umin, lmin, smax, su, sv   per segment
+    eb, umin, lmin, smax, su, sv, nS, nV   per segment
     seg0, segoff, segblk   the segments of block b: seg0[b] + segoff[a], a < b0 b1; the block of each
                     segment (segment_maps: the index arithmetic once, not in the loops)
     """
@@ -267,6 +336,8 @@ class LazyArrays(NamedTuple):
     ev_d: np.ndarray
     TC: np.ndarray
     TW: np.ndarray
+    NC: np.ndarray
+    NW: np.ndarray
     S: np.ndarray
     V: np.ndarray
     keyU: np.ndarray
@@ -278,6 +349,8 @@ class LazyArrays(NamedTuple):
     smax: np.ndarray
     su: np.ndarray
     sv: np.ndarray
+    nS: np.ndarray
+    nV: np.ndarray
     seg0: np.ndarray
     segoff: np.ndarray
     segblk: np.ndarray
@@ -294,6 +367,8 @@ def _sync_segment(s, th, tu, g, geo, z, Ef, E, r, b, gamma, unstable, pos, do_sc
     z.smax[r] = sm
     z.su[r] = z.S[b]
     z.sv[r] = z.V[b]
+    z.nS[r] = 0.0
+    z.nV[r] = 0.0
     z.eb[r] = E
     return mm, mj, pos
 
@@ -305,12 +380,8 @@ def _rekey(geo, z, b):
     sm = 0.0
     for a in range(geo.b0 * geo.b1):
         r = z.seg0[b] + z.segoff[a]
-        a_ = z.umin[r] + z.su[r] + z.sv[r]
-        if a_ < ku:
-            ku = a_
-        a_ = z.lmin[r] - z.su[r] + z.sv[r]
-        if a_ < kd:
-            kd = a_
+        ku = min(ku, z.umin[r] + z.su[r] + z.sv[r] - z.nS[r] - z.nV[r])
+        kd = min(kd, z.lmin[r] - z.su[r] + z.sv[r] + z.nS[r] - z.nV[r])
         if z.smax[r] > sm:
             sm = z.smax[r]
     z.keyU[b] = ku
@@ -335,8 +406,8 @@ def failing_segments(geo, z_w, E, Ef, gamma, thmax, A, fail, failb):
             n0 = nf
             for a in range(geo.b0 * geo.b1):
                 r = z.seg0[b] + z.segoff[a]
-                ds = Sb - z.su[r]
-                dw = Vb - z.sv[r]
+                ds = Sb - z.su[r] + z.nS[r]
+                dw = Vb - z.sv[r] + z.nV[r]
                 if (z.umin[r] - ds - dw - sl - gamma <= 0.0
                         or z.lmin[r] + ds - dw - sl + gamma <= 0.0):
                     fail[nf] = r
@@ -408,6 +479,8 @@ def all_stats(s, th, tu, geo, z_w, E, src):
         z.smax[r] = sm
         z.su[r] = 0.0
         z.sv[r] = 0.0
+        z.nS[r] = 0.0
+        z.nV[r] = 0.0
         z.eb[r] = E
     for b in range(z.S.size):
         z.S[b] = 0.0
@@ -429,10 +502,8 @@ def fold_thresholds(s, th, sites, k, geo, z_w):
             z.umin[r] = t - s[j]
         if t + s[j] < z.lmin[r]:
             z.lmin[r] = t + s[j]
-        if z.umin[r] + z.su[r] + z.sv[r] < z.keyU[b]:
-            z.keyU[b] = z.umin[r] + z.su[r] + z.sv[r]
-        if z.lmin[r] - z.su[r] + z.sv[r] < z.keyD[b]:
-            z.keyD[b] = z.lmin[r] - z.su[r] + z.sv[r]
+        z.keyU[b] = min(z.keyU[b], z.umin[r] + z.su[r] + z.sv[r] - z.nS[r] - z.nV[r])
+        z.keyD[b] = min(z.keyD[b], z.lmin[r] - z.su[r] + z.sv[r] + z.nS[r] - z.nV[r])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -458,7 +529,7 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb, blb):
     best = np.inf
     for a in range(nseg):
         r = z.seg0[b1] + z.segoff[a]
-        lb = z.umin[r] - (z.S[b1] - z.su[r]) - (z.V[b1] - z.sv[r]) - sl
+        lb = z.umin[r] - (z.S[b1] - z.su[r] + z.nS[r]) - (z.V[b1] - z.sv[r] + z.nV[r]) - sl
         if lb < best:
             best = lb
             r1 = r
@@ -488,7 +559,7 @@ def trigger(s, th, tu, g, geo, z_w, Ef, E, gamma, thmax, A, cand, candlb, blb):
         sl = _slack(E, Ef, z.smaxb[b], thmax, gamma, Vb, A)
         for a in range(nseg):
             r = z.seg0[b] + z.segoff[a]
-            if r == r1 or z.umin[r] - (Sb - z.su[r]) - (Vb - z.sv[r]) - sl - gamma > bm:
+            if r == r1 or z.umin[r] - (Sb - z.su[r] + z.nS[r]) - (Vb - z.sv[r] + z.nV[r]) - sl - gamma > bm:
                 continue
             if z.eb[r] != E:
                 synced += 1

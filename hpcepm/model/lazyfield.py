@@ -32,7 +32,7 @@ class LazyBoundViolation(AssertionError):
 
 class LazyField:
     _BLOCK = ("S", "V", "keyU", "keyD", "smaxb")
-    _SEGMENT = ("eb", "umin", "lmin", "smax", "su", "sv")
+    _SEGMENT = ("eb", "umin", "lmin", "smax", "su", "sv", "nS", "nV")
     _SCALARS = ("E", "Ef", "thmax", "mean_f", "pend_dsum", "pend_abs", "work")
 
     def __init__(self, prop, s: np.ndarray, th: np.ndarray, random_th: bool, period: int | None = None,
@@ -52,12 +52,13 @@ class LazyField:
         self.random_th = bool(random_th)
         self.g = make_kernel(dim, L).g.reshape(-1)
         tc, tw = lazy.bound_tables(self.g, self.geo)
+        nc, nw = lazy.near_tables(self.g, self.geo)
         if bound_scale != 1.0:  # tests plant a wrong bound with it
-            tw = tw * bound_scale
+            tw, nw = tw * np.float32(bound_scale), nw * np.float32(bound_scale)
         self.sf = s.copy()
         cap = max(64, min(2 * self.period, N))  # grown when a step needs more (_grow)
         z = {"ev_site": np.zeros(cap, dtype=np.int64), "ev_c": np.zeros((3, cap), dtype=np.int64),
-             "ev_d": np.zeros(cap), "TC": tc, "TW": tw}
+             "ev_d": np.zeros(cap), "TC": tc, "TW": tw, "NC": nc, "NW": nw}
         z.update({a: np.zeros(self.NB) for a in self._BLOCK})
         z.update({a: np.zeros(self.NS) for a in self._SEGMENT})
         z["eb"] = np.zeros(self.NS, dtype=np.int64)
@@ -103,7 +104,7 @@ class LazyField:
         if hi > self.period or paths.BOUND_COST * k * self.NB > paths.FLUSH_COST * N:
             return self.flush(th, gamma, unstable)
         z = self.z
-        lazy.add_bounds(z.ev_c, z.ev_d, lo, hi, self.geo, z.TC, z.TW, z.S, z.V)
+        lazy.add_bounds(z.ev_c, z.ev_d, lo, hi, self.geo, self._z_w)
         self.work += self.B * lazy.sync_sources(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef,
                                                 self.E, sites, k)
         nf, nb, pend = lazy.failing_segments(self.geo, self._z_w, self.E, self.Ef, gamma, self.thmax,
@@ -168,6 +169,8 @@ class LazyField:
             z.V[:] = 0.0
             z.su[:] = 0.0
             z.sv[:] = 0.0
+            z.nS[:] = 0.0
+            z.nV[:] = 0.0
         return nu
 
     def sync_all(self, th: np.ndarray, gamma: float) -> None:
@@ -221,7 +224,7 @@ class LazyField:
         bj = z.segblk[r]
         move = self.eager[sel] - self.s[sel]
         tol = 1e-12
-        ds, dw = z.S[bj] - z.su[r], z.V[bj] - z.sv[r]
+        ds, dw = z.S[bj] - z.su[r] + z.nS[r], z.V[bj] - z.sv[r] + z.nV[r]
         over = np.abs(move - ds) > dw + tol
         if np.any(over):
             i = np.flatnonzero(over)[0]

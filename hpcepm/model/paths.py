@@ -37,8 +37,8 @@ def lazy_refusal(dim: int, L: int, precision: str, block: int | None = None) -> 
     if precision != "float64":
         return "the lazy path is float64 only (its float32 slack after 1000 pending events would be ~3e-3)"
     B = BLOCK_SIDE[dim] if block is None else block
-    if L % B or L < 2 * B:
-        return f"L = {L} is not a multiple of the block side {B} with at least 2 blocks per axis"
+    if L % B or L < 3 * B:
+        return f"L = {L} is not a multiple of the block side {B} with at least 3 blocks per axis"
     return ""
 
 
