@@ -26,7 +26,7 @@ PERIOD_DIV = 512
 # Cost weights, in units of one site add of a sync: a flush (one FFT of the pending events, then every
 # block exact) per site, a bound update per block and event. The path flushes when the syncs since the
 # last flush have cost one flush, or when a step's bound updates would.
-FLUSH_COST = 7.0
+FLUSH_COST = 10.0
 BOUND_COST = 0.5
 REVISION = 1  # of the path's decisions and bits
 
