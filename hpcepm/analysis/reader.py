@@ -20,9 +20,10 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import yaml
 
 from ..errors import InputError
-from ..model import variants
+from ..model import precisions, variants
 from ..results import schema
 from ..results.schema import DONE, FAILED, PROGRESS
 
@@ -73,6 +74,7 @@ class CampaignData:
     snapshots: list[Snapshot] = field(default_factory=list)
     duplicates: int = 0
     warnings: list[str] = field(default_factory=list)
+    precision: str = precisions.DEFAULT  # the job's (its `precision` key, in the file's job_yaml)
 
     @property
     def done(self) -> np.ndarray:
@@ -107,6 +109,18 @@ def _open(path: str) -> h5py.File:
         raise ResultFileError(f"{path}: not an HDF5 file, so not an hpcepm result file ({e})") from None
 
 
+def _job_precision(attrs: h5py.AttributeManager) -> str:
+    """The precision its job ran in: the `precision` key of the job YAML the file keeps (float64, the
+    default, where the key or the YAML is absent: a file of hpcepm 0.1 had no other)."""
+    if "job_yaml" not in attrs:
+        return precisions.DEFAULT
+    try:
+        doc = yaml.safe_load(schema.attr_str(attrs["job_yaml"]))
+    except yaml.YAMLError:
+        return precisions.DEFAULT
+    return str(doc.get("precision", precisions.DEFAULT)) if isinstance(doc, dict) else precisions.DEFAULT
+
+
 def _read_one(path: str) -> dict:
     with _open(path) as f:
         schema.check_format(f, path, ResultFileError)
@@ -114,6 +128,7 @@ def _read_one(path: str) -> dict:
             "job_hash": _attr_str(f.attrs, "job_hash", path),
             "job_name": _attr_str(f.attrs, "job_name", path) if "job_name" in f.attrs else "",
             "variant": _attr_str(f.attrs, "variant", path) if "variant" in f.attrs else variants.LEGACY,
+            "precision": _job_precision(f.attrs),
         }
         try:
             out["gamma"] = np.asarray(f["grid/gamma"][...], dtype=np.float64)
@@ -230,7 +245,8 @@ def read_results(paths: Sequence[str | Path]) -> CampaignData:
     columns = {c.name: gather(c.name, c.output.read_as) for c in _output_columns()}
     c = CampaignData(
         paths=[p for p, _ in files], job_hash=f0["job_hash"], job_name=f0["job_name"], variant=f0["variant"],
-        gamma=f0["gamma"], **{name: gather(name, dt) for name, dt in _TASK_FIELDS.items()},
+        precision=f0["precision"], gamma=f0["gamma"],
+        **{name: gather(name, dt) for name, dt in _TASK_FIELDS.items()},
         **{name: gather(name, dt) for name, (_, dt) in _RUN_FIELDS.items()}, threads=gather("threads", "i8"),
         **{name: v for name, v in columns.items() if name in _DATA_FIELDS and name not in _TASK_FIELDS},
         columns=columns,

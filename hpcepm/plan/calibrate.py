@@ -13,7 +13,8 @@ Sources, in the order `load_model` looks for them:
    machine (its `meta` says which, with the load it was measured under).
 
 A new calibration is measured on this machine by plan/measure.py (`calibrate_here`, and the partial
-remeasurements of `python -m hpcepm.plan.calibrate --units-only / --stops-only / --precision-only`).
+remeasurements of `python -m hpcepm.plan.calibrate --units-only / --stops-only / --precision-only /
+--paths-only`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..model import stops, variants
+from ..model import paths, stops, variants
 from .costmodel import CalibrationError, CostModel, build
 from .counts import FILE_COUNTS, Point
 
@@ -124,7 +125,7 @@ def extend(base: CostModel, pts: list[Point]) -> CostModel:
     meta = dict(base.meta)
     meta["extended_with"] = sorted({p.source for p in pts})
     return build(keep + pts, base.units, base.slowdown, meta, machine_prior=base.machine,
-                 precision=base.precision)
+                 precision=base.precision, paths=base.paths)
 
 
 # ------------------------------------------------------------------------------------------ result files
@@ -133,6 +134,8 @@ def extend(base: CostModel, pts: list[Point]) -> CostModel:
 def points_from_results(path: str) -> list[Point]:
     """One Point per (dim, L, R/M, threads, stop rule) of the done rows of a result file (module docstring;
     a file written before obs/stop ran every sample to gamma_max), read by hpcepm.analysis.reader. Its
+    engine path is its lattice's default in the job's precision (paths.default_path): the engine chooses
+    by size, so a pilot's lazy-size rows hold lazy times (costmodel, "Engine path"). Its
     sparse_events count is the rows' own where the file has the engine counter `sparse_events` (every
     row of the point >= 0), else NaN (the cost model estimates it from the calibration)."""
     from ..analysis.reader import ResultFileError, read_results
@@ -188,6 +191,7 @@ def points_from_results(path: str) -> list[Point]:
                 float(ts_a.std(ddof=1)) if len(rows) > 1 else 0.0,
                 source=Path(path).name,
                 stop=stop,
+                path=paths.default_path(dim, L, camp.precision),
             )
         )
     return out
@@ -232,11 +236,26 @@ def baseline_of(model: CostModel) -> int:
     return int(v) if v else 200 * 2**20
 
 
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    """--sizes D:L,D:L,...: [(D, L), ...]; CalibrationError naming the bad item."""
+    out = []
+    for item in text.split(","):
+        d, sep, L = item.strip().partition(":")
+        if not sep or not d.strip().isdigit() or not L.strip().isdigit():
+            raise CalibrationError(f"--sizes: {item.strip()!r} is not D:L (e.g. 2:1024,3:64)")
+        out.append((int(d), int(L)))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """python -m hpcepm.plan.calibrate [--out PATH] [--samples N]: calibrate_here from the shell (the
     packaged calibration.json was made with --out hpcepm/plan/calibration.json --samples 4, its stopped-run
-    points with --stops-only --samples 8, its precision table with --precision-only --samples 3)."""
+    points with --stops-only --samples 8, its precision table with --precision-only --samples 3; its paths
+    table is provisional: one sample each, seed 7, of the lazy path's commit, meta.paths_measured). Bad
+    input (a flag, --sizes, a calibration that cannot be read): one line on stderr, exit 2, nothing
+    written."""
     import argparse
+    import sys
 
     ap = argparse.ArgumentParser(prog="python -m hpcepm.plan.calibrate")
     ap.add_argument("--out", default=None, help="where to save (default: the user calibration path)")
@@ -257,19 +276,52 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="measure the float32 / float64 speed ratios again, keeping the rest of --out",
     )
+    ap.add_argument(
+        "--paths-only",
+        action="store_true",
+        help="measure the lazy / eager engine path time ratios again (both stop rules), keeping the rest of "
+        "--out",
+    )
+    ap.add_argument("--sizes", default=None, metavar="D:L,...",
+                    help="--paths-only: the lattices (default 2:1024,2:2048,3:48,3:64,3:96)")
+    ap.add_argument("--block", type=int, default=None,
+                    help="--paths-only: the lazy path's block side (default: the engine's, paths.BLOCK_SIDE)")
     a = ap.parse_args(argv)
-    from .measure import calibrate_here, remeasure_precision, remeasure_stops, remeasure_units
+    from .measure import (
+        PATH_SIZES,
+        calibrate_here,
+        remeasure_paths,
+        remeasure_precision,
+        remeasure_stops,
+        remeasure_units,
+    )
 
-    if a.precision_only:
-        remeasure_precision(a.out or user_calibration_path(), samples=max(2, a.samples))
-        return 0
-    if a.stops_only:
-        remeasure_stops(a.out or user_calibration_path(), samples=a.samples)
-        return 0
-    if a.units_only:
-        remeasure_units(a.out or user_calibration_path(), passes=a.passes)
-        return 0
-    calibrate_here(a.out, samples=a.samples, passes=a.passes)
+    try:
+        if (a.sizes is not None or a.block is not None) and not a.paths_only:
+            raise CalibrationError("--sizes and --block go with --paths-only")
+        if a.paths_only:
+            if a.samples < 1:
+                raise CalibrationError(f"--samples {a.samples}: at least one sample")
+            if a.block is not None and a.block < 1:
+                raise CalibrationError(f"--block {a.block}: a positive block side")
+            sizes = parse_sizes(a.sizes) if a.sizes is not None else list(PATH_SIZES)
+            opts = {"block": a.block} if a.block is not None else None
+            remeasure_paths(a.out or user_calibration_path(), samples=a.samples, sizes=sizes,
+                            lazy_options=opts)
+            return 0
+        if a.precision_only:
+            remeasure_precision(a.out or user_calibration_path(), samples=max(2, a.samples))
+            return 0
+        if a.stops_only:
+            remeasure_stops(a.out or user_calibration_path(), samples=a.samples)
+            return 0
+        if a.units_only:
+            remeasure_units(a.out or user_calibration_path(), passes=a.passes)
+            return 0
+        calibrate_here(a.out, samples=a.samples, passes=a.passes)
+    except CalibrationError as e:
+        print(f"{ap.prog}: error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

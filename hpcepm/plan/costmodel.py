@@ -45,6 +45,24 @@ of the same statistics), the time is multiplied by the measured ratio
 (no table: float64's time, with a note). Its relative error, that of the measured ratios, is interpolated
 the same way.
 
+Engine path (hpcepm.model.paths): the unit times, counts and machine terms are those of the eager path
+(the lazy path has the same counters, classified as the eager path would). Where paths.chooses_lazy says
+a sample runs lazy, the time is multiplied by the measured path ratio (`path ratio`, path_ratio)
+
+    r(D, L, stop) = t(lazy) / t(eager)   of engine runs of the same seeds, timed together
+                    (`paths` table, per D and stop rule, measure.measure_paths)
+    ln r linear in ln N between the measured L (a power law per segment); below the smallest measured L
+    the smallest L's ratio; beyond the largest, the power law of the last two points (the gain grows with
+    L: clamping would price the paper's 2D L = 4096 / 3D L = 164 at the largest measured L's gain)
+
+and its relative error is sigma_r = sqrt(se(N)^2 + (k_r ln(N / N_top))^2) (the last term beyond N_top only,
+like the counts' extrapolation term): se the measured ratios' relative error interpolated linearly in
+ln N (clamped), k_r = max(sqrt(se_top^2 + se_next^2), |ln r_top - ln r_top'|) / ln(N_top / N_next), the
+slope's own error and, with three or more measured L, the error of predicting the largest point from the
+two before it (r_top'). No table for (D, stop): the eager time, with a note. Result-file points of a
+lazy-path L (Point.path) are predicted with the ratio when they rescale the machine terms, so that a
+pilot's lazy times are not divided by the ratio once in the fit and multiplied by it again in the plan.
+
 Uncertainty of the predicted mean (one standard deviation, relative), in quadrature:
     counts     for each count, the fit's standard error at (N, x) and an extrapolation term k_c ln(N / N_top)
                (N_top the largest calibrated N), k_c = |error| / ln(N_top / N_next) of the same fit made
@@ -69,6 +87,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..model import paths as engine_paths
 from ..model import precisions, stops, variants
 from .counts import COUNTS, CountFit, Point, fit_count
 from .machinefit import (
@@ -87,6 +106,7 @@ from .units import UNIT_NAMES, interp_lin_logx, interp_loglog
 FORMAT = "hpcepm-plan-calibration"
 FORMAT_VERSION = 1
 GAMMA_EXTRAP = 0.10  # relative uncertainty per unit strain beyond the calibrated gamma range
+PATH_SE_ONE = 0.10  # relative error of a path ratio measured on one seed (no spread to measure it by)
 
 
 class CalibrationError(InputError):
@@ -121,6 +141,8 @@ class CostModel:
     meta: dict[str, Any]
     # precision -> dim -> {"L": [...], "factor": [t(precision) / t(float64)], "rel_se": [...]}
     precision: dict[str, dict[str, dict[str, list[float]]]] = field(default_factory=dict)
+    # dim -> stop rule -> {"L": [...], "factor": [t(lazy) / t(eager)], "rel_se": [...]}
+    paths: dict[str, dict[str, dict[str, list[float]]]] = field(default_factory=dict)
 
     # ---- units
     def unit_times(self, dim: int, L: int, threads: int = 1) -> tuple[dict[str, float], list[str]]:
@@ -163,6 +185,29 @@ class CostModel:
             notes.append(f"D={dim} L={L} outside the measured {precision} speed ratios (L {tab['L'][0]}.."
                          f"{tab['L'][-1]}): the nearest end's is used")
         return interp_lin_logx(L, tab["L"], tab["factor"]), interp_lin_logx(L, tab["L"], tab["rel_se"]), notes
+
+    def path_factor(self, dim: int, L: int, stop: str, precision: str = precisions.DEFAULT
+                    ) -> tuple[float, float, list[str]]:
+        """(r(D, L, stop), its relative error, notes) of the module docstring where the sample runs the
+        lazy path (paths.chooses_lazy), (1, 0, []) where it runs the eager one."""
+        if not engine_paths.chooses_lazy(dim, L, precision):
+            return 1.0, 0.0, []
+        return self.lazy_ratio(dim, L, stop)
+
+    def lazy_ratio(self, dim: int, L: int, stop: str) -> tuple[float, float, list[str]]:
+        """(r(D, L, stop), its relative error, notes) of a sample that ran the lazy path; (1, 0, a note)
+        without a table for (D, stop)."""
+        tab = self.paths.get(str(dim), {}).get(stop)
+        if not tab or not tab.get("L"):
+            return 1.0, 0.0, [f"D={dim} L={L} runs the lazy engine path, but the calibration has no lazy / "
+                              f"eager timing for D={dim}, stop {stop}: the eager path's time is used "
+                              "(measure it with python -m hpcepm.plan.calibrate --paths-only)"]
+        notes = []
+        if L > tab["L"][-1]:
+            notes.append(f"D={dim} L={L} beyond the measured lazy / eager ratios (L <= {tab['L'][-1]}, stop "
+                         f"{stop}): the power law of the last two extrapolated")
+        r, se = path_ratio(L**dim, [x**dim for x in tab["L"]], tab["factor"], tab["rel_se"])
+        return r, se, notes
 
     # ---- counts
     def _count_fits(self, variant: str, dim: int, stop: str = stops.FULL_RUN
@@ -288,9 +333,10 @@ class CostModel:
         d = max(0.0, math.log(L**dim / m.N_top)) if m.N_top > 0 else 0.0
         var += m.rel_rms**2 + (m.k_extrap * d) ** 2
         pf, pf_se, n3 = self.precision_factor(dim, L, precision)
-        var += pf_se**2
-        notes += n3
-        return Prediction(t * pf, math.sqrt(var), self.cv.get(str(dim), 0.2), c, shares, notes)
+        rf, rf_se, n4 = self.path_factor(dim, L, stop, precision)
+        var += pf_se**2 + rf_se**2
+        notes += n3 + n4
+        return Prediction(t * pf * rf, math.sqrt(var), self.cv.get(str(dim), 0.2), c, shares, notes)
 
     def counts_of(self, p: Point) -> dict[str, float]:
         """p's mean counts, with sparse_events estimated (module docstring) where p lacks it."""
@@ -316,6 +362,7 @@ class CostModel:
             "cv": self.cv,
             "points": [p.to_json() for p in self.points],
             "precision": self.precision,
+            **({"paths": self.paths} if self.paths else {}),
         }
 
     @classmethod
@@ -338,6 +385,7 @@ class CostModel:
             cv={k: float(v) for k, v in d["cv"].items()},
             meta=d.get("meta", {}),
             precision=d.get("precision", {}),  # absent in calibrations made before float32 was priced
+            paths=d.get("paths", {}),  # absent in calibrations made before the lazy path was priced
         )
 
     def save(self, path: str | Path) -> None:
@@ -359,6 +407,28 @@ class CostModel:
             raise CalibrationError(f"{path}: unreadable calibration ({e})") from None
 
 
+def path_ratio(N: float, Ns: list[float], factors: list[float], rel_se: list[float]) -> tuple[float, float]:
+    """(r, sigma_r) of the module docstring's path ratio at N sites, from the ratios `factors` measured at
+    the sizes Ns (ascending) with relative errors `rel_se`."""
+    lN = np.log(np.asarray(Ns, dtype=float))
+    lr = np.log(np.asarray(factors, dtype=float))
+    x = math.log(N)
+    se = float(np.interp(x, lN, np.asarray(rel_se, dtype=float)))
+    if x <= lN[0] or lN.size == 1:
+        return float(factors[0]), se
+    i = int(min(np.searchsorted(lN, x) - 1, lN.size - 2))  # the segment of x; beyond the largest, the last
+    slope = (lr[i + 1] - lr[i]) / (lN[i + 1] - lN[i])
+    r = float(math.exp(lr[i] + slope * (x - lN[i])))
+    if x <= lN[-1]:
+        return r, se
+    span = lN[-1] - lN[-2]
+    err = math.hypot(rel_se[-1], rel_se[-2])  # the slope's own error, times span
+    if lN.size >= 3:  # the two points before the largest, extended to it: how far off that was
+        s0 = (lr[-2] - lr[-3]) / (lN[-2] - lN[-3])
+        err = max(err, abs(float(lr[-2] + s0 * span - lr[-1])))
+    return r, math.hypot(se, err / span * (x - lN[-1]))
+
+
 def _gkey(g: float) -> str:
     return f"{g:.6g}"
 
@@ -375,12 +445,14 @@ def build(
     meta: dict,
     machine_prior: dict[str, MachineFit] | None = None,
     precision: dict | None = None,
+    paths: dict | None = None,
 ) -> CostModel:
     """Fit everything from calibration points (module docstring). Points of source 'engine' were timed on
     the machine of `units` and fit lam, tau_T; result-file points only rescale them (`scale_machine`),
     on top of `machine_prior` where a dimension has no engine points. `precision`: the measured speed
-    ratios of other precisions (CostModel.precision), kept as they are."""
-    model = CostModel(units, slowdown, points, {}, {}, {}, meta, dict(precision or {}))
+    ratios of other precisions (CostModel.precision), `paths` the lazy / eager ones (CostModel.paths),
+    kept as they are; a lazy-path result-file point is predicted with its ratio (path_factor)."""
+    model = CostModel(units, slowdown, points, {}, {}, {}, meta, dict(precision or {}), dict(paths or {}))
     groups: dict[tuple[str, int, str, str], list[Point]] = {}
     for p in points:
         if p.stop == stops.FULL_RUN and p.source.startswith(ENGINE + ":"):
@@ -444,7 +516,10 @@ def build(
             def machine_of(p: Point, m=m, stop_m=stop_m) -> MachineFit:
                 return stop_m.get(p.stop, m)
 
-            mu, rms = machine_factor(other, machine_of, units_of, model.counts_of)
+            def ratio_of(p: Point) -> float:
+                return model.lazy_ratio(p.dim, p.L, p.stop)[0] if p.path == engine_paths.LAZY else 1.0
+
+            mu, rms = machine_factor(other, machine_of, units_of, model.counts_of, ratio_of)
             where = f"x{math.exp(mu):.3g} fitted to {len(other)} result-file point(s)"
             top = sorted({p.L for p in other})[-2:]  # the L machine_factor fits at
             model.meta.setdefault("result_factor", {})[str(dim)] = {

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ..model import stops
+from ..model import paths, stops
 
 COUNTS = ("triggers", "sparse_steps", "events", "fft_steps", "sparse_events")
 # What a result file row has: every count (sparse_events since 0.3's engine counter; an older file lacks
@@ -47,6 +47,9 @@ class Point:
     t_sd: float  # sample standard deviation of t
     source: str = "engine"  # "engine" (units' machine) or a result file
     stop: str = stops.FULL_RUN  # the stop rule its samples ran with (hpcepm.model.stops)
+    # the engine path its samples ran (hpcepm.model.paths): the calibration's own engine runs are eager;
+    # a result file's rows ran the default path of their lattice (costmodel: "Engine path")
+    path: str = paths.EAGER
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -61,6 +64,7 @@ class Point:
             "t_sd": self.t_sd,
             "source": self.source,
             "stop": self.stop,
+            **({"path": self.path} if self.path != paths.EAGER else {}),
             **{c: self.counts[c] for c in COUNTS if math.isfinite(self.counts.get(c, math.nan))},
         }
 
@@ -79,6 +83,7 @@ class Point:
             float(d["t_sd"]),
             d.get("source", "engine"),
             d.get("stop", stops.FULL_RUN),
+            d.get("path", paths.EAGER),
         )
 
     @property

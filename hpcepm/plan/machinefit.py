@@ -120,12 +120,15 @@ def fit_machine(pts: list[Point], units_of, counts_of) -> MachineFit:
     return m
 
 
-def machine_factor(pts: list[Point], machine_of, units_of, counts_of) -> tuple[float, float]:
+def machine_factor(pts: list[Point], machine_of, units_of, counts_of, ratio_of=None) -> tuple[float, float]:
     """(mu, rms): the weighted (samples) mean and scatter of ln(t / predicted) over the points of the two
-    largest L (nearest to the sizes the plan extrapolates to), each against machine_of(point)."""
+    largest L (nearest to the sizes the plan extrapolates to), each against machine_of(point), its
+    prediction times ratio_of(point) where given (the lazy path's t(lazy) / t(eager) of a point that ran
+    it: the machine terms are the eager path's)."""
     Ls = sorted({p.L for p in pts})
     pts = [p for p in pts if p.L in Ls[-2:]]
-    ln_ratio = np.array([math.log(p.t / m_pred(machine_of(p), counts_of(p), units_of(p))) for p in pts])
+    ln_ratio = np.array([math.log(p.t / (m_pred(machine_of(p), counts_of(p), units_of(p))
+                                         * (ratio_of(p) if ratio_of else 1.0))) for p in pts])
     w = np.array([float(p.n) for p in pts])
     mu = float(np.sum(w * ln_ratio) / np.sum(w))
     return mu, math.sqrt(float(np.sum(w * (ln_ratio - mu) ** 2) / np.sum(w)))

@@ -5,8 +5,10 @@ that plan/calibrate.py's sources are made of.
 use, the bandwidth slow-down with all cores busy, the resident size of an idle worker, and engine runs
 at small L (2D L <= 256, 3D L <= 32 by default: about a minute of CPU) recorded at several strains, so
 that one run gives the counts at every gamma_max up to its own. `remeasure_units`, `remeasure_stops`
-and `remeasure_precision` measure one part again and keep the rest of a saved calibration
-(`python -m hpcepm.plan.calibrate --units-only / --stops-only / --precision-only`).
+`remeasure_precision` and `remeasure_paths` measure one part again and keep the rest of a saved
+calibration (`python -m hpcepm.plan.calibrate --units-only / --stops-only / --precision-only /
+--paths-only`). `calibrate_here` does not time the lazy engine path (its ratio needs eager runs of the
+lazy sizes, minutes per sample): --paths-only does.
 """
 
 from __future__ import annotations
@@ -21,11 +23,13 @@ from typing import Any
 
 import numpy as np
 
+from ..model import paths as engine_paths
 from ..model import stops, variants
+from ..model.paths import EAGER, LAZY
 from ..model.precisions import DEFAULT as BASE_PRECISION
 from ..model.precisions import NAMES as PRECISION_NAMES
 from .calibrate import user_calibration_path
-from .costmodel import CalibrationError, CostModel, build
+from .costmodel import PATH_SE_ONE, CalibrationError, CostModel, build
 from .counts import COUNTS, Point
 
 CALIBRATION_SEED = 20240601
@@ -65,10 +69,14 @@ def profile_run(
     threads: int = 1,
     stop: str = stops.FULL_RUN,
     precision: str = BASE_PRECISION,
+    path: str | None = None,
+    lazy_options: dict | None = None,
 ) -> list[dict[str, Any]]:
     """One engine sample advanced through `gammas`: its cumulative counters (sparse_events among them: the
     engine counts the events of its sparse steps) and CPU/wall seconds at each. With stop dn_final the
-    sample may end before a strain of `gammas`: the later records repeat its final counts."""
+    sample may end before a strain of `gammas`: the later records repeat its final counts. `path`: the
+    engine path, forced ('eager', 'lazy'; None: the lattice's default), `lazy_options` the lazy path's
+    (Simulation's)."""
     from ..model.engine import Simulation
     from ..model.sample import SampleParams
 
@@ -86,7 +94,7 @@ def profile_run(
         precision=precision,
     )
     seed = np.random.SeedSequence(CALIBRATION_SEED, spawn_key=(dim, L, int(round(x * 1e9)), sample))
-    sim = Simulation(params, seed)
+    sim = Simulation(params, seed, path=path, lazy_options=lazy_options)
     out = []
     cpu = wall = 0.0
     for g in sorted(gammas):
@@ -109,7 +117,9 @@ def engine_points(
     rules: Sequence[str] = stops.NAMES,
 ) -> list[Point]:
     """Calibration points from engine runs on this machine (one warm-up run per shape first, so that
-    kernel, FFT plan and plane table are built before anything is timed, as in a campaign worker). For
+    kernel, FFT plan and plane table are built before anything is timed, as in a campaign worker), on
+    the eager path at every L (the cost model's terms are the eager path's; the lazy path is priced by
+    the `paths` table, measure_paths). For
     each stop rule other than gamma_max, the same seeds are run again with it to max(gammas): one point
     per (D, L, x) at that strain, whose counts average over the stop strains of its samples."""
     from ..model.engine import warm_up
@@ -118,10 +128,12 @@ def engine_points(
     pts = []
     for dim, Ls in sorted(shapes.items()):
         for L in Ls:
-            profile_run(dim, L, xs[len(xs) // 2], 10**6, (min(gammas),), variant, threads)  # builds caches
+            profile_run(dim, L, xs[len(xs) // 2], 10**6, (min(gammas),), variant, threads,
+                        path=EAGER)  # builds caches
             t0 = time.perf_counter()
             for x in xs:
-                runs = ([profile_run(dim, L, x, s, gammas, variant, threads) for s in range(samples)]
+                runs = ([profile_run(dim, L, x, s, gammas, variant, threads, path=EAGER)
+                         for s in range(samples)]
                         if stops.FULL_RUN in rules else [])
                 for k, g in enumerate(sorted(gammas) if runs else ()):
                     ts = np.array([r[k]["cpu" if threads == 1 else "wall"] for r in runs])
@@ -142,7 +154,7 @@ def engine_points(
                         )
                     )
                 for rule in (r for r in rules if r != stops.FULL_RUN):
-                    ends = [profile_run(dim, L, x, s, (max(gammas),), variant, threads, rule)[-1]
+                    ends = [profile_run(dim, L, x, s, (max(gammas),), variant, threads, rule, path=EAGER)[-1]
                             for s in range(samples)]
                     ts = np.array([r["cpu" if threads == 1 else "wall"] for r in ends])
                     pts.append(Point(variant, dim, L, x, max(gammas), threads, samples,
@@ -270,7 +282,7 @@ def remeasure_stops(path: str | Path, samples: int = 8, rules: Sequence[str] = s
         p.source = tag
     meta = dict(old.meta)
     meta["stops_measured"] = machine_meta() | {"samples": samples, "rules": list(rules)}
-    model = build(keep + pts, old.units, old.slowdown, meta, precision=old.precision)
+    model = build(keep + pts, old.units, old.slowdown, meta, precision=old.precision, paths=old.paths)
     model.save(path)
     return model
 
@@ -287,7 +299,8 @@ def measure_precision(
     `gamma` in float64 and in each other precision, alternately (so that a drift of the machine's speed
     enters both), after one untimed run per shape and precision that builds kernel, FFT plan and caches.
     float32 runs other avalanche sequences of the same statistics (its own event counts), so the ratio is
-    taken per event, the unit most of a sample's time scales with: factor = (sum t / sum events of the
+    taken per event, the unit most of a sample's time scales with (both on the eager path, which float32
+    always runs: the lazy path is priced by its own ratio, measure_paths): factor = (sum t / sum events of the
     other precision) / (the same of float64), rel_se = the standard error of the per-seed ratios of
     t / events relative to their mean."""
     table: dict[str, Any] = {pr: {} for pr in precisions}
@@ -296,12 +309,12 @@ def measure_precision(
             table[pr][str(dim)] = {"L": [], "factor": [], "rel_se": []}
         for L in sorted(Ls):
             for pr in (BASE_PRECISION, *precisions):
-                profile_run(dim, L, x, 10**6, (min(0.05, gamma),), precision=pr)
+                profile_run(dim, L, x, 10**6, (min(0.05, gamma),), precision=pr, path=EAGER)
             t = {pr: [] for pr in (BASE_PRECISION, *precisions)}
             ev = {pr: [] for pr in t}
             for s in range(samples):
                 for pr in t:
-                    end = profile_run(dim, L, x, s, (gamma,), precision=pr)[-1]
+                    end = profile_run(dim, L, x, s, (gamma,), precision=pr, path=EAGER)[-1]
                     t[pr].append(end["cpu"])
                     ev[pr].append(max(1, end["events"]))
             for pr in precisions:
@@ -331,7 +344,7 @@ def remeasure_precision(path: str | Path, samples: int = 3, log: Callable[[str],
     meta["precision_measured"] = machine_meta() | {"samples": samples, "x": PRECISION_X,
                                                    "gamma": PRECISION_GAMMA}
     table = measure_precision(samples=samples, log=log)
-    model = build(old.points, old.units, old.slowdown, meta, precision=table)
+    model = build(old.points, old.units, old.slowdown, meta, precision=table, paths=old.paths)
     model.save(path)
     return model
 
@@ -358,6 +371,107 @@ def remeasure_units(
         for th in old.units
     }
     meta["units_measured"]["loadavg_after"] = machine_meta()["loadavg"]
-    model = build(old.points, units, old.slowdown, meta, precision=old.precision)
+    model = build(old.points, units, old.slowdown, meta, precision=old.precision, paths=old.paths)
+    model.save(path)
+    return model
+
+
+# The lazy path's ratio: at the sizes where it is the default (paths.LAZY_MIN_L) and the next ones.
+PATH_SIZES: tuple[tuple[int, int], ...] = ((2, 1024), (2, 2048), (3, 48), (3, 64), (3, 96))
+PATH_RULES: tuple[str, ...] = tuple(r for r in stops.NAMES if r != stops.FULL_RUN) + (stops.FULL_RUN,)
+PATH_GAMMA = 2.0  # the paper jobs' gamma_max
+
+
+def path_x(dim: int, L: int) -> float:
+    """R of the path ratio's runs: the paper's R_c(N) (analysis/paper.py) at N = L^dim, to 0.01."""
+    from ..analysis import paper
+
+    return round(float(paper.for_variant(variants.DEFAULT).rc(float(L) ** dim)), 2)
+
+
+def check_path_sizes(sizes: Sequence[tuple[int, int]], lazy_options: dict | None = None) -> None:
+    """CalibrationError naming the first (D, L) of `sizes` that the lazy path cannot run (paths.lazy_refusal,
+    with lazy_options' block side), or a repeated one."""
+    block = (lazy_options or {}).get("block")
+    seen = set()
+    for dim, L in sizes:
+        if dim not in engine_paths.BLOCK_SIDE:
+            raise CalibrationError(f"--sizes {dim}:{L}: the dimension must be 2 or 3")
+        why = engine_paths.lazy_refusal(dim, L, BASE_PRECISION, block)
+        if why:
+            raise CalibrationError(f"--sizes {dim}:{L}: the lazy path cannot run it: {why}")
+        if (dim, L) in seen:
+            raise CalibrationError(f"--sizes {dim}:{L} given twice")
+        seen.add((dim, L))
+
+
+def measure_paths(
+    sizes: Sequence[tuple[int, int]] = PATH_SIZES,
+    samples: int = 2,
+    rules: Sequence[str] = PATH_RULES,
+    gamma: float = PATH_GAMMA,
+    lazy_options: dict | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """The `paths` table of CostModel (costmodel's docstring, "Engine path"): per (D, L) and stop rule,
+    `samples` seeds run to `gamma` at R = path_x(D, L) on the eager and on the lazy path, alternately (so
+    that a drift of the machine's speed enters both), both forced (Simulation's path), after one untimed
+    short run per shape and path that builds kernel, FFT plan and caches. The two paths run the same
+    dynamics, so the counters of each pair must be equal (CalibrationError if not) and the ratio is one of
+    times: factor = sum t(lazy) / sum t(eager), rel_se = the standard error of the per-seed ratios
+    relative to their mean (PATH_SE_ONE for one seed)."""
+    if samples < 1:
+        raise CalibrationError(f"--samples {samples}: at least one sample")
+    check_path_sizes(sizes, lazy_options)
+    table: dict[str, Any] = {}
+    for dim, L in sorted(sizes):
+        x = path_x(dim, L)
+        for p in (EAGER, LAZY):
+            profile_run(dim, L, x, 10**6, (0.02,), path=p, lazy_options=lazy_options if p == LAZY else None)
+        for rule in rules:
+            t: dict[str, list[float]] = {EAGER: [], LAZY: []}
+            for s in range(samples):
+                ends = {}
+                for p in (EAGER, LAZY):
+                    ends[p] = profile_run(dim, L, x, s, (gamma,), stop=rule, path=p,
+                                          lazy_options=lazy_options if p == LAZY else None)[-1]
+                    t[p].append(ends[p]["cpu"])
+                diff = [c for c in COUNTS if ends[EAGER][c] != ends[LAZY][c]]
+                if diff:
+                    raise CalibrationError(
+                        f"D={dim} L={L} R={x:g} seed {s}, stop {rule}: the lazy path's counters differ from "
+                        "the eager path's ("
+                        + ", ".join(f"{c} {ends[LAZY][c]} vs {ends[EAGER][c]}" for c in diff) + ")")
+            ratios = np.array(t[LAZY]) / np.array(t[EAGER])
+            row = table.setdefault(str(dim), {}).setdefault(rule, {"L": [], "factor": [], "rel_se": []})
+            row["L"].append(L)
+            row["factor"].append(float(np.sum(t[LAZY]) / np.sum(t[EAGER])))
+            se = (float(ratios.std(ddof=1) / math.sqrt(samples) / ratios.mean()) if samples > 1
+                  else PATH_SE_ONE)
+            row["rel_se"].append(se)
+            if log:
+                log(f"paths D={dim} L={L} R={x:g} stop {rule}: lazy / eager = {row['factor'][-1]:.3f} "
+                    f"(+- {se:.3f}), eager {np.mean(t[EAGER]):.3g} s, lazy {np.mean(t[LAZY]):.3g} s per "
+                    "sample")
+    return table
+
+
+def remeasure_paths(path: str | Path, samples: int = 2, sizes: Sequence[tuple[int, int]] = PATH_SIZES,
+                    lazy_options: dict | None = None, log: Callable[[str], None] | None = print
+                    ) -> CostModel:
+    """Measure the paths table again (measure_paths), keeping everything else of the calibration at
+    `path`; the sizes are checked and the calibration read before anything runs. Saved over `path`."""
+    from ..model.engine import warm_up
+
+    old = CostModel.load(path)
+    check_path_sizes(sizes, lazy_options)
+    warm_up()
+    meta = dict(old.meta)
+    table = measure_paths(sizes, samples, lazy_options=lazy_options, log=log)
+    meta["paths_measured"] = machine_meta() | {
+        "samples": samples, "seeds": f"profile_run samples 0..{samples - 1}", "gamma": PATH_GAMMA,
+        "R": "the paper's R_c(N), to 0.01", "sizes": [f"{d}:{L}" for d, L in sizes],
+        **({"lazy_options": dict(lazy_options)} if lazy_options else {})}
+    model = build(old.points, old.units, old.slowdown, meta, precision=old.precision, paths=table)
     model.save(path)
     return model
