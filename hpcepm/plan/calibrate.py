@@ -42,18 +42,22 @@ def user_calibration_path() -> Path:
 
 def machines_of(meta: dict) -> str:
     """Which machine measured what in a calibration's meta: its own host, CPU, cores and date, and those of
-    the stop-rule factors and precision ratios where another session (another machine) measured them."""
+    the stop-rule factors, precision ratios and path ratios where another session (another machine)
+    measured them (and whether they are provisional)."""
 
     def one(m: dict) -> str:
         return (f"{m.get('host', '?')}, {m.get('cpu', '?')}, {m.get('cores', '?')} cores, "
                 f"{str(m.get('date', '?'))[:10]}")
 
     out = f"unit times, counts and machine terms on {one(meta)}"
-    for key, what in (("stops_measured", "stop-rule factors"), ("precision_measured", "precision ratios")):
+    for key, what in (("stops_measured", "stop-rule factors"), ("precision_measured", "precision ratios"),
+                      ("paths_measured", "lazy / eager path ratios")):
         m = meta.get(key)
         if isinstance(m, dict):
             same = all(m.get(k) == meta.get(k) for k in ("host", "cpu", "cores"))
             out += f"; {what} on {'the same machine, ' + str(m.get('date', '?'))[:10] if same else one(m)}"
+            if m.get("provisional"):
+                out += f" (provisional: {m.get('samples', '?')} sample(s) each, {m.get('seeds', '?')})"
     return out
 
 

@@ -199,13 +199,14 @@ class CostModel:
         without a table for (D, stop)."""
         tab = self.paths.get(str(dim), {}).get(stop)
         if not tab or not tab.get("L"):
-            return 1.0, 0.0, [f"D={dim} L={L} runs the lazy engine path, but the calibration has no lazy / "
-                              f"eager timing for D={dim}, stop {stop}: the eager path's time is used "
-                              "(measure it with python -m hpcepm.plan.calibrate --paths-only)"]
+            return 1.0, 0.0, [f"D={dim} L >= {engine_paths.LAZY_MIN_L[dim]} runs the lazy engine path, but "
+                              f"the calibration has no lazy / eager timing for D={dim}, stop {stop}: the "
+                              "eager path's time is used (measure it with python -m hpcepm.plan.calibrate "
+                              "--paths-only)"]
         notes = []
         if L > tab["L"][-1]:
-            notes.append(f"D={dim} L={L} beyond the measured lazy / eager ratios (L <= {tab['L'][-1]}, stop "
-                         f"{stop}): the power law of the last two extrapolated")
+            notes.append(f"D={dim} L > {tab['L'][-1]}, stop {stop}: beyond the measured lazy / eager path "
+                         "ratios, the power law in N of the last two measured L extrapolated")
         r, se = path_ratio(L**dim, [x**dim for x in tab["L"]], tab["factor"], tab["rel_se"])
         return r, se, notes
 

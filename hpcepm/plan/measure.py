@@ -386,7 +386,10 @@ def path_x(dim: int, L: int) -> float:
     """R of the path ratio's runs: the paper's R_c(N) (analysis/paper.py) at N = L^dim, to 0.01."""
     from ..analysis import paper
 
-    return round(float(paper.for_variant(variants.DEFAULT).rc(float(L) ** dim)), 2)
+    pap = paper.for_variant(variants.DEFAULT)
+    if pap is None or dim not in pap.dims:
+        raise CalibrationError(f"no paper R_c(N) for the {variants.DEFAULT} variant in D={dim}")
+    return round(float(pap.dims[dim].rc(float(L) ** dim)), 2)
 
 
 def check_path_sizes(sizes: Sequence[tuple[int, int]], lazy_options: dict | None = None) -> None:
