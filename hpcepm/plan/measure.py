@@ -394,7 +394,7 @@ def path_x(dim: int, L: int) -> float:
 
 def check_path_sizes(sizes: Sequence[tuple[int, int]], lazy_options: dict | None = None) -> None:
     """CalibrationError naming the first (D, L) of `sizes` that the lazy path cannot run (paths.lazy_refusal,
-    with lazy_options' block side), or a repeated one."""
+    with lazy_options' block side), a repeated one, or one whose R (path_x) is not > 0."""
     block = (lazy_options or {}).get("block")
     seen = set()
     for dim, L in sizes:
@@ -405,6 +405,9 @@ def check_path_sizes(sizes: Sequence[tuple[int, int]], lazy_options: dict | None
             raise CalibrationError(f"--sizes {dim}:{L}: the lazy path cannot run it: {why}")
         if (dim, L) in seen:
             raise CalibrationError(f"--sizes {dim}:{L} given twice")
+        if path_x(dim, L) <= 0:
+            raise CalibrationError(f"--sizes {dim}:{L}: the paper's R_c(N) there is {path_x(dim, L):g}, not "
+                                   "a disorder (too small a lattice)")
         seen.add((dim, L))
 
 
@@ -463,7 +466,8 @@ def remeasure_paths(path: str | Path, samples: int = 2, sizes: Sequence[tuple[in
                     lazy_options: dict | None = None, log: Callable[[str], None] | None = print
                     ) -> CostModel:
     """Measure the paths table again (measure_paths), keeping everything else of the calibration at
-    `path`; the sizes are checked and the calibration read before anything runs. Saved over `path`."""
+    `path` as it is (meta gains paths_measured); the sizes are checked and the calibration read before
+    anything runs. Saved over `path`."""
     from ..model.engine import warm_up
 
     old = CostModel.load(path)
@@ -475,6 +479,8 @@ def remeasure_paths(path: str | Path, samples: int = 2, sizes: Sequence[tuple[in
         "samples": samples, "seeds": f"profile_run samples 0..{samples - 1}", "gamma": PATH_GAMMA,
         "R": "the paper's R_c(N), to 0.01", "sizes": [f"{d}:{L}" for d, L in sizes],
         **({"lazy_options": dict(lazy_options)} if lazy_options else {})}
-    model = build(old.points, old.units, old.slowdown, meta, precision=old.precision, paths=table)
-    model.save(path)
-    return model
+    # no refit: the ratio enters no fit of the saved calibration (its points are eager engine runs), so
+    # every other value stays as it was, to the bit
+    old.paths, old.meta = table, meta
+    old.save(path)
+    return old
