@@ -19,10 +19,13 @@
 # to the nearest 10 and at least 40, gives every L the standard error of L = 48 with 800:
 # 800 / 390 / 230 / 120 / 70 / 40.
 # Predicted cost (`hpcepm-campaign jobs/paper-3d.yaml --plan --slurm ntasks=129,cpus-per-task=1,
-# time=24:00:00`, packaged calibration; 2-sigma ranges, which a pilot's `--calibrate` narrows):
-#   L = 48: 5.3 s per sample, 44 core-hours      L = 64: 21 s, 99        L = 80: 67 s, 301
-#   L = 104: 4.8 min, 1.1e3                      L = 128: 20 min, 2.3e3  L = 164: 3.0 h, 8.7e3 (1.4e3 .. 5.5e4)
-#   total 1.25e4 core-hours (2.3e3 .. 7.1e4); one 128-core node: 4 d of computing, 4 requeues;
+# time=24:00:00`, packaged calibration; 2-sigma ranges, which a pilot's `--calibrate` narrows; the lazy
+# engine path (every L here) priced by the calibration's provisional lazy / eager ratios of stopped
+# samples, one sample each: docs/PLANNING.md, "Engine path"; full runs priced eager):
+#   L = 48: 4.1 s per sample, 34 core-hours      L = 64: 15 s, 69        L = 80: 39 s, 176
+#   L = 104: 2.2 min, 488                        L = 128: 8.7 min, 993   L = 164: 81 min, 3.9e3 (6.2e2 .. 2.6e4)
+#   total 5.7e3 core-hours (1.1e3 .. 3.3e4); one 128-core node: 44 h of computing, 1 requeue (before the
+#   lazy path: 1.25e4 (2.3e3 .. 7.1e4), 4 d, 4 requeues);
 #   0.6 GiB per worker (73 GiB per node), result file 295 MiB, 15 GiB of checkpoints.
 #   Before: every sample run to gamma_max, 6.2e4 core-hours (1.3e4 .. 3.3e5), 20 d; with the stop rules
 #   and the paper's counts on the high wings, 1.8e4.

@@ -5,7 +5,8 @@ samples should go (adaptive R windows around the susceptibility peak). docs/PLAN
     machinefit  the machine terms of that form: fitted to engine runs, rescaled by other timings
     units       unit times of the engine's operations per lattice, memory-bandwidth slow-down
     calibrate   calibration data: the packaged or saved calibration, the task times of result files
-    measure     a calibration measured on this machine: engine runs, unit times, slow-down, precision ratios
+    measure     a calibration measured on this machine: engine runs, unit times, slow-down, precision ratios,
+                lazy / eager path ratios
     memory      bytes per worker (array inventory), result-file and checkpoint sizes
     planner     the per-(D, L) table, totals and the SLURM shape of a job
     refine      a job extended around the chi_dis peak of a coarse scan
