@@ -47,7 +47,7 @@ the same way.
 
 Engine path (hpcepm.model.paths): the unit times, counts and machine terms are those of the eager path
 (the lazy path has the same counters, classified as the eager path would). Where paths.chooses_lazy says
-a sample runs lazy, the time is multiplied by the measured path ratio (`path ratio`, path_ratio)
+a sample runs lazy, the time is multiplied by the measured path ratio (path_ratio)
 
     r(D, L, stop) = t(lazy) / t(eager)   of engine runs of the same seeds, timed together
                     (`paths` table, per D and stop rule, measure.measure_paths)
