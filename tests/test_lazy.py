@@ -8,9 +8,9 @@ import pytest
 
 from hpcepm.model import paths
 from hpcepm.model.engine import Simulation, choose_path
+from hpcepm.model.kernel import make_kernel
 from hpcepm.model.lazy import bound_tables, geometry, near_tables
 from hpcepm.model.lazyfield import LazyBoundViolation
-from hpcepm.model.kernel import make_kernel
 from hpcepm.model.sample import SampleParams
 
 # (dim, L, block): 4 .. 8 blocks per axis, so that most blocks are deferred at most steps

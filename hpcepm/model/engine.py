@@ -60,9 +60,9 @@ import numpy as np
 from . import precisions, stops, variants
 from .avalanche import _DONE, AvalancheAt, Draws, SparseSteps, _sparse_steps, avalanche_increments
 from .lazyfield import LazyField
-from .paths import EAGER, LAZY, PATHS, default_path, lazy_refusal
 from .memory import draw_block
 from .observables import Recorder, field_mean, invariant_line_means
+from .paths import EAGER, LAZY, PATHS, default_path, lazy_refusal
 from .propagator import Propagator
 from .records import wire
 from .sample import COUNTERS, Result, SampleParams

@@ -43,7 +43,6 @@ alone, never of timing or of the thread count).
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numba
@@ -75,8 +74,8 @@ def geometry(dim: int, L: int, B: int) -> Geometry:
 
 
 def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
-    """(TC, TW), flat float32: the midrange and the half-range of G over the window of block q seen from a unit
-    event at x, TC = (max + min) / 2, TW = (max - min) / 2 of G(b dq - p + t) over t in the box, for the
+    """(TC, TW), flat float32: the midrange and the half-range of G over the window of block q seen from a
+    unit event at x, TC = (max + min) / 2, TW = (max - min) / 2 of G(b dq - p + t) over t in the box, for the
     source phase p = x mod b (per axis) and the block offset dq = q - x // b (mod m), so that
     G(j - x) in [TC - TW, TC + TW] for every j of the block, 0 for the near blocks (dq in {-1, 0, 1}^D,
     bounded per segment by near_tables); contiguous in dq for each phase. Index

@@ -3,7 +3,7 @@
     LazyField(prop, s, th, random_th, period=None, block=None, debug=False)
     step(sites, d, k, th, gamma, unstable) -> nu    s += G * d (deferred), the next unstable set in flat order
     next_trigger(th, gamma) -> (i, margin)          the eager definition, from the blocks that can hold it
-    mean() -> float                                 mean of the exact field: mean at the last flush - sum d / N
+    mean() -> float                                 mean of the exact field (last flush's - sum d / N)
     flush(th, gamma, ...)                           every block exact (also at the end of a run)
 
 `s` is the engine's own array: block b of it is the field after events 0 .. eb_b - 1 (exact for the
@@ -124,8 +124,9 @@ class LazyField:
     def next_trigger(self, th: np.ndarray, gamma: float) -> tuple[int, float]:
         """(i*, margin): i* = argmin_j (th_j - (s_j + gamma)), first flat index on ties."""
         self._tu = self.prop.uniform_threshold
-        i, x, synced, pend, nc = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef, self.E,
-                                          gamma, self.thmax, self.pend_abs, self.fail, self.candlb, self.blb)
+        i, x, synced, pend, nc = lazy.trigger(self.s, th, self._tu, self.g, self.geo, self._z_w, self.Ef,
+                                              self.E, gamma, self.thmax, self.pend_abs, self.fail,
+                                              self.candlb, self.blb)
         self.stats["triggers"] += 1
         self.stats["trigger_synced"] += synced
         self.stats["trigger_sync_events"] += pend
@@ -265,5 +266,6 @@ class LazyField:
         if sites.shape != (n,) or d.shape != (n,):
             raise ValueError(f"state entries lazy_ev_site / lazy_ev_d must hold {n} pending events")
         self._grow(0, max(z.ev_site.size, n))
-        lazy.add_events(self.z.ev_site, self.z.ev_c, self.z.ev_d, 0, sites.astype(np.int64), d.astype(np.float64),
+        z = self.z
+        lazy.add_events(z.ev_site, z.ev_c, z.ev_d, 0, sites.astype(np.int64), d.astype(np.float64),
                         n, self.geo)
