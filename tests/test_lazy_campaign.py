@@ -23,10 +23,10 @@ threads: 1
 output: {output}
 ensembles:
   - dim: 3
-    L: [%d]
+    L: [LAZY_L]
     R: [0.45]
     samples: 1
-""" % LAZY_MIN_L[3]
+""".replace("LAZY_L", str(LAZY_MIN_L[3]))
 
 
 @pytest.mark.mpi

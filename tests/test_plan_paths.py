@@ -159,7 +159,7 @@ def test_paths_only_writes_only_that_table(tmp_path):
     out = tmp_path / "cal.json"
     out.write_text(PACKAGED.read_text())
     before = json.loads(out.read_text())
-    assert main(["--paths-only", "--samples", "1", "--sizes", "2:32,3:16", "--out", str(out)]) == 0
+    assert main(["--paths-only", "--samples", "1", "--sizes", "2:48,3:16", "--out", str(out)]) == 0
     after = json.loads(out.read_text())
     assert set(after) == set(before)
     for k in before:
@@ -170,21 +170,37 @@ def test_paths_only_writes_only_that_table(tmp_path):
     assert after["meta"]["paths_measured"]["samples"] == 1
     tab = after["paths"]
     assert set(tab) == {"2", "3"} and all(set(tab[d]) == {"dn_final", "gamma_max"} for d in tab)
-    for d, L in (("2", 32), ("3", 16)):
+    for d, L in (("2", 48), ("3", 16)):
         for rule in ("dn_final", "gamma_max"):
             row = tab[d][rule]
             assert row["L"] == [L] and row["rel_se"] == [PATH_SE_ONE] and 0.05 < row["factor"][0] < 50
+
+
+def test_paths_only_rules_keeps_the_other_rules_rows(tmp_path):
+    """--rules gamma_max measures that rule alone: the packaged dn_final rows stay as they were."""
+    out = tmp_path / "cal.json"
+    out.write_text(PACKAGED.read_text())
+    before = json.loads(out.read_text())["paths"]
+    assert main(["--paths-only", "--samples", "1", "--sizes", "3:16", "--rules", "gamma_max",
+                 "--out", str(out)]) == 0
+    after = json.loads(out.read_text())
+    for d in before:
+        assert after["paths"][d]["dn_final"] == before[d]["dn_final"]
+    assert after["paths"]["3"]["gamma_max"]["L"] == [16]
+    meta = after["meta"]["paths_measured"]
+    assert meta["rules"] == ["gamma_max"] and meta["rules_kept_from_before"] == ["dn_final"]
+    assert main(["--paths-only", "--rules", "full", "--out", str(out)]) == 2
 
 
 @pytest.mark.parametrize("argv,msg", [
     (["--sizes", "2:100"], "not a multiple of the block side 16"),
     (["--sizes", "2-64"], "is not D:L"),
     (["--sizes", "4:16"], "the dimension must be 2 or 3"),
-    (["--sizes", "2:32,2:32"], "given twice"),
+    (["--sizes", "2:48,2:48"], "given twice"),
     (["--samples", "0"], "at least one sample"),
     (["--block", "0"], "a positive block side"),
     (["--block", "8", "--sizes", "3:12"], "not a multiple of the block side 8"),
-    (["--sizes", "3:8"], "not a disorder"),
+    (["--block", "2", "--sizes", "3:8"], "not a disorder"),
 ])
 def test_paths_only_refuses_bad_input(argv, msg, tmp_path, capsys):
     out = tmp_path / "cal.json"
@@ -196,9 +212,9 @@ def test_paths_only_refuses_bad_input(argv, msg, tmp_path, capsys):
 
 def test_paths_only_refuses_a_missing_calibration_and_stray_flags(tmp_path, capsys):
     missing = tmp_path / "none.json"
-    assert main(["--paths-only", "--sizes", "2:32", "--out", str(missing)]) == 2
+    assert main(["--paths-only", "--sizes", "2:48", "--out", str(missing)]) == 2
     assert "unreadable calibration" in capsys.readouterr().err and not missing.exists()
-    assert main(["--precision-only", "--sizes", "2:32", "--out", str(missing)]) == 2
+    assert main(["--precision-only", "--sizes", "2:48", "--out", str(missing)]) == 2
     assert "go with --paths-only" in capsys.readouterr().err and not missing.exists()
 
 

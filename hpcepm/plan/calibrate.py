@@ -290,8 +290,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="--paths-only: the lattices (default 2:1024,2:2048,3:48,3:64,3:96)")
     ap.add_argument("--block", type=int, default=None,
                     help="--paths-only: the lazy path's block side (default: the engine's, paths.BLOCK_SIDE)")
+    ap.add_argument("--rules", default=None, metavar="RULE,...",
+                    help="--paths-only: the stop rules to measure (default both); the others' rows are kept")
     a = ap.parse_args(argv)
     from .measure import (
+        PATH_RULES,
         PATH_SIZES,
         calibrate_here,
         remeasure_paths,
@@ -301,8 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     try:
-        if (a.sizes is not None or a.block is not None) and not a.paths_only:
-            raise CalibrationError("--sizes and --block go with --paths-only")
+        if (a.sizes is not None or a.block is not None or a.rules is not None) and not a.paths_only:
+            raise CalibrationError("--sizes, --block and --rules go with --paths-only")
         if a.paths_only:
             if a.samples < 1:
                 raise CalibrationError(f"--samples {a.samples}: at least one sample")
@@ -310,8 +313,12 @@ def main(argv: list[str] | None = None) -> int:
                 raise CalibrationError(f"--block {a.block}: a positive block side")
             sizes = parse_sizes(a.sizes) if a.sizes is not None else list(PATH_SIZES)
             opts = {"block": a.block} if a.block is not None else None
+            rules = list(PATH_RULES) if a.rules is None else a.rules.split(",")
+            bad = [r for r in rules if r not in PATH_RULES]
+            if bad or not rules:
+                raise CalibrationError(f"--rules {a.rules}: one or more of {', '.join(PATH_RULES)}")
             remeasure_paths(a.out or user_calibration_path(), samples=a.samples, sizes=sizes,
-                            lazy_options=opts)
+                            lazy_options=opts, rules=rules)
             return 0
         if a.precision_only:
             remeasure_precision(a.out or user_calibration_path(), samples=max(2, a.samples))

@@ -463,22 +463,30 @@ def measure_paths(
 
 
 def remeasure_paths(path: str | Path, samples: int = 2, sizes: Sequence[tuple[int, int]] = PATH_SIZES,
-                    lazy_options: dict | None = None, log: Callable[[str], None] | None = print
-                    ) -> CostModel:
-    """Measure the paths table again (measure_paths), keeping everything else of the calibration at
-    `path` as it is (meta gains paths_measured); the sizes are checked and the calibration read before
-    anything runs. Saved over `path`."""
+                    lazy_options: dict | None = None, log: Callable[[str], None] | None = print,
+                    rules: Sequence[str] = PATH_RULES) -> CostModel:
+    """Measure the paths table again (measure_paths) for `rules`, keeping everything else of the
+    calibration at `path` as it is, the other rules' rows of the table included (meta gains
+    paths_measured: this measurement, its rules and the rules kept from before); the sizes are checked
+    and the calibration read before anything runs. Saved over `path`."""
     from ..model.engine import warm_up
 
     old = CostModel.load(path)
     check_path_sizes(sizes, lazy_options)
     warm_up()
     meta = dict(old.meta)
-    table = measure_paths(sizes, samples, lazy_options=lazy_options, log=log)
-    meta["paths_measured"] = machine_meta() | {
+    new = measure_paths(sizes, samples, rules=rules, lazy_options=lazy_options, log=log)
+    table = {d: {r: row for r, row in by_rule.items() if r not in rules}
+             for d, by_rule in (old.paths or {}).items()}
+    for d, by_rule in new.items():
+        table.setdefault(d, {}).update(by_rule)
+    measured = machine_meta() | {
         "samples": samples, "seeds": f"profile_run samples 0..{samples - 1}", "gamma": PATH_GAMMA,
         "R": "the paper's R_c(N), to 0.01", "sizes": [f"{d}:{L}" for d, L in sizes],
         **({"lazy_options": dict(lazy_options)} if lazy_options else {})}
+    kept = sorted({r for by_rule in table.values() for r in by_rule} - set(rules))
+    meta["paths_measured"] = measured | {"rules": sorted(rules)} | (
+        {"rules_kept_from_before": kept} if kept else {})
     # no refit: the ratio enters no fit of the saved calibration (its points are eager engine runs), so
     # every other value stays as it was, to the bit
     old.paths, old.meta = table, meta
