@@ -6,6 +6,7 @@
     python -m benchmarks.lazy_engine --sizes 2:4096 --samples 1 --lazy-only
     python -m benchmarks.lazy_engine --quick               2D L 128, 3D L 32 forced lazy (seconds)
     python -m benchmarks.lazy_engine --json out.json       every row as JSON too
+    python -m benchmarks.lazy_engine --report a.json b.json   the README's markdown table of saved rows
 
 Each sample is a task of jobs/paper-2d.yaml / paper-3d.yaml's seed (hpcepm.job.tasks.make_task, samples
 0 .. K-1) at R = the paper's fit R_c(N) = 0.35 - 0.61 N^-0.14 (2D), 0.5 - 1.29 N^-0.15 (3D), rounded to
@@ -78,7 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lazy-only", action="store_true", help="the lazy path alone, eager from the cost model")
     ap.add_argument("--quick", action="store_true", help="2D L 128, 3D L 32 forced lazy, seconds")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--report", nargs="+", default=None, metavar="JSON", help="markdown table of saved rows")
     args = ap.parse_args(argv)
+    if args.report:
+        rows = [r for f in args.report for r in json.load(open(f))["rows"]]
+        print(report(rows))
+        return 0
     from hpcepm.model.engine import warm_up
 
     warm_up()
@@ -118,6 +124,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{len(bad)} pair(s) with different dynamics", file=sys.stderr)
         return 1
     return 0
+
+
+def report(rows: list[dict]) -> str:
+    """The markdown table of benchmark rows (README)."""
+    out = ["| D | L | R | stop | eager CPU s | lazy CPU s | gain | same dynamics | flushes | segment syncs |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        model = r["eager_from"] == "model"
+        same_ = "-" if r["same"] is None else ("yes" if r["same"] else "NO")
+        st = r["lazy_stats"]
+        out.append(f"| {r['dim']} | {r['L']} | {r['R']:.2f} | {r['stop']} | {r['eager_s']:.3g}"
+                   f"{' (cost model)' if model else ''} | {r['lazy_s']:.3g} | {r['gain']:.2f} | {same_} | "
+                   f"{st['flushes']} | {st['synced'] + st['trigger_synced']} |")
+    return "\n".join(out)
 
 
 def _model_eager(dim: int, L: int, R: float, stop: str) -> float:

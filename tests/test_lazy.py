@@ -216,3 +216,20 @@ def test_lazy_state_refuses_a_wrong_entry():
     st["lazy_S"] = st["lazy_S"][:-1]
     with pytest.raises(ValueError, match="lazy_S"):
         Simulation.from_state(p, st)
+
+
+def test_benchmark_quick_pairs_have_the_same_dynamics(tmp_path):
+    """benchmarks/lazy_engine.py --quick: every eager / lazy pair has the same counters and Delta n_max,
+    and --report renders the README's table of them."""
+    import json
+
+    from benchmarks import lazy_engine
+
+    out = tmp_path / "q.json"
+    assert lazy_engine.main(["--quick", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert len(rows) == 2 and all(r["same"] for r in rows)
+    assert all(r["counters"]["triggers"] > 0 for r in rows)
+    assert all(r["lazy_stats"]["steps"] == r["counters"]["steps"] for r in rows)
+    table = lazy_engine.report(rows).splitlines()
+    assert len(table) == 4 and table[2].startswith("| 2 | 128 |") and "| yes |" in table[2]
