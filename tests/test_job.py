@@ -583,6 +583,58 @@ def test_variant_revision(tmp_path: Path) -> None:
     assert "variant_revision" not in _job(tmp_path).model()
 
 
+# Model hashes on main before the engine path joined the model part (hpcepm 0.2's, measured there).
+MAIN_HASH_BASE = "78e32ce39d48f4822f74972954ad5ca2649c5f405c9395f61127c7ff32011024"
+MAIN_HASH_SHIPPED = {"smoke": "1500c55ccea7fd6ac02addc06e37d8e751923f5192676d8e0b4960e576ba58d4",
+                     "2d": "508d1a61cf2f5e0b45884ccfcdde4a6ffee64fe44700240594526690850be48e",
+                     "3d": "d7e6b7fdbf02c29b99a30fbc5bf654e8694e6a0111775e79048657d9de500715",
+                     "paper-2d": "beed74b0228b97c478e0eda22968f6c52691979f35c39f9fe4d4debbdeba11d8",
+                     "paper-3d": "208d1320f621bf2f61b10f35120c12863e3aee8aa7ac62092db8fe8e8514beac"}
+
+
+def test_engine_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Convention (engine path): a job with a lattice that runs the lazy path gains "engine_path" =
+    # paths.identity() | the switch, so an eager-path file at those sizes is refused; every all-eager job
+    # keeps the hash it had before (pinned against main's hashes).
+    from hpcepm.model import paths
+
+    assert _job(tmp_path).model_hash() == MAIN_HASH_BASE and "engine_path" not in _job(tmp_path).model()
+    for name in ("smoke", "2d", "3d"):
+        assert load_job(JOBS / f"{name}.yaml").model_hash() == MAIN_HASH_SHIPPED[name], name
+    entry = paths.identity() | {"lazy_min_L": {"2": 1024, "3": 48}}
+    lazy = _job(tmp_path, ensembles=[_ens(L=[8, 1024])])
+    assert lazy.model()["engine_path"] == entry and lazy.model_hash() != MAIN_HASH_BASE
+    # the rule, not the lattice list: more lazy lattices (or a 3D one) keep the hash
+    more = _job(tmp_path, ensembles=[_ens(L=[8, 1024, 2048]), {"dim": 3, "L": 48, "R": 0.5, "samples": 1}])
+    assert more.model_hash() == lazy.model_hash()
+    assert _job(tmp_path, ensembles=[{"dim": 3, "L": 48, "R": 0.5, "samples": 1}]).model_hash() == \
+        lazy.model_hash()
+    # lattices the lazy path cannot run stay eager: L not a multiple of the block side, float32, L < min
+    assert "engine_path" not in _job(tmp_path, ensembles=[_ens(L=[1032])]).model()
+    f32 = [{"dim": 3, "L": 48, "R": 0.5, "samples": 1}]
+    assert "engine_path" not in _job(tmp_path, _with(precision="float32", ensembles=f32)).model()
+    small3 = [{"dim": 3, "L": 44, "R": 0.5, "samples": 1}]
+    assert "engine_path" not in _job(tmp_path, ensembles=small3).model()
+    # the paper jobs change their hash, and still share it with their pilots
+    for d in (2, 3):
+        paper = load_job(JOBS / f"paper-{d}d.yaml")
+        assert paper.model()["engine_path"] == entry
+        assert paper.model_hash() != MAIN_HASH_SHIPPED[f"paper-{d}d"]
+        assert load_job(JOBS / f"paper-{d}d-pilot.yaml").model_hash() == paper.model_hash()
+        # --refine reads an all-eager pilot's file (the same dynamics): the old hash is among those
+        assert paper.same_dynamics_hashes() == {paper.model_hash(), MAIN_HASH_SHIPPED[f"paper-{d}d"]}
+        assert not paper.accepts_hash(MAIN_HASH_SHIPPED[f"paper-{d}d"])  # but never written into
+    assert _job(tmp_path).same_dynamics_hashes() == {MAIN_HASH_BASE}
+    # a constant that moves the lazy path's bits, or its switch, moves the hash of lazy jobs only
+    lazy_hash = lazy.model_hash()  # Job.model() reads paths' constants at each call
+    monkeypatch.setattr(paths, "PERIOD_DIV", 2 * paths.PERIOD_DIV)
+    assert lazy.model_hash() != lazy_hash
+    monkeypatch.undo()
+    monkeypatch.setitem(paths.LAZY_MIN_L, 3, 64)
+    assert lazy.model_hash() != lazy_hash
+    assert _job(tmp_path).model_hash() == MAIN_HASH_BASE
+
+
 def test_default_gamma_max() -> None:
     # Convention (default gamma_max): 2.0, past every measured mean yield strain (<= 1 as R -> 0), so the
     # analysis' plateau window (the last 20%) starts after yielding for every declared variant.

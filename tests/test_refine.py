@@ -145,6 +145,27 @@ def test_refine_predicts_the_window_of_an_unscanned_L(tmp_path):
     assert any(p.peak for p in r.points[(2, 64)])
 
 
+def test_refine_reads_an_all_eager_pilot_of_a_job_with_lazy_lattices(tmp_path):
+    """A pilot whose lattices all run the eager path has no engine_path in its hash (convention "engine
+    path", hpcepm.job.jobfile); a job that adds lazy lattices refines from it (the same dynamics), and the
+    refined job keeps the lazy job's hash. A file of another seed is still refused."""
+    from hpcepm.plan.refine import RefineError, refined_job
+
+    model = Scaling(a=0.5, c=0.25, Rc_inf=0.6, A=2.0, b=0.5)
+    pilot, _ = _setup(tmp_path, model)  # L = 16, 32: its file carries the all-eager hash
+    big_path = tmp_path / "big.yaml"
+    big_path.write_text(JOB.format(Ls=[16, 32, 1024], n=400))
+    big = load_job(big_path)
+    assert "engine_path" in big.model() and big.model_hash() != pilot.model_hash()
+    r = refine(big, [str(tmp_path / "syn.h5")], load_model([])[0])
+    assert next(w for w in r.windows if w.L == 1024).status == "predicted"
+    assert refined_job(big, r, tmp_path / "refined.yaml").model_hash() == big.model_hash()
+    other = tmp_path / "other.yaml"
+    other.write_text(big_path.read_text().replace("seed: 9", "seed: 10"))
+    with pytest.raises(RefineError, match="another job"):
+        refine(load_job(other), [str(tmp_path / "syn.h5")], load_model([])[0])
+
+
 def test_refine_cli_writes_a_job_that_extends_the_same_file(tmp_path, capsys):
     model = Scaling(a=0.5, c=0.25, Rc_inf=0.6, A=2.0, b=0.5)
     job, job_path = _setup(tmp_path, model)

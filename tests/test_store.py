@@ -210,6 +210,35 @@ def test_refuses_other_model_and_leaves_file_untouched(tmp_path):
     assert path.read_bytes() == data and path.stat().st_mtime_ns == mtime
 
 
+def test_eager_path_file_at_lazy_sizes_is_refused(tmp_path):
+    """The convention "engine path" (hpcepm.job.jobfile): a file that an hpcepm before the lazy path wrote
+    at 2D L = 1024 (its hash: the model part without engine_path) is refused by the same job text now,
+    saying why, the file untouched; and an all-eager file is not extended by a first lazy lattice."""
+    from hpcepm.job.hashes import model_sha
+
+    path = tmp_path / "out.h5"
+    text = JOB.format(R="[0.3]", samples=1, extra="").replace("L: [8, 12]", "L: [8, 1024]")
+    job = parse_job(text, tmp_path)
+    eager_model = {k: v for k, v in job.model().items() if k != "engine_path"}
+    assert len(eager_model) == len(job.model()) - 1
+    old = st.JobInfo(job.name, job.text, model_sha(eager_model), job.variant, job.seed)
+    st.open_store(path, old, job.tasks()).close()
+    data = path.read_bytes()
+    now = st.JobInfo(job.name, job.text, job.model_hash(), job.variant, job.seed)
+    with pytest.raises(st.StoreError, match="another model") as info:
+        st.open_store(path, now, job.tasks())
+    assert "lazy engine path" in str(info.value) and "engine_path" in str(info.value)
+    assert path.read_bytes() == data
+    small, info_small, tasks_small = make_job(tmp_path / "s")
+    (tmp_path / "s").mkdir()
+    st.open_store(tmp_path / "s" / "out.h5", info_small, tasks_small).close()
+    big = parse_job(text, tmp_path / "s")
+    with pytest.raises(st.StoreError, match="engine_path"):
+        st.open_store(tmp_path / "s" / "out.h5", st.JobInfo(big.name, big.text, big.model_hash(), big.variant,
+                                                            big.seed), big.tasks())
+    assert "engine_path" not in small.model()
+
+
 def test_refuses_foreign_files(tmp_path):
     _, info, tasks = make_job(tmp_path)
     junk = tmp_path / "junk.h5"

@@ -26,6 +26,16 @@ Conventions (each pinned by a test of the same name in tests/test_job.py):
     variant revision              the declared variant's revision (hpcepm.model.variants) joins the
                                   model part as "variant_revision" when > 0, so a file written before a
                                   change of that variant's results is refused, not mixed
+    engine path                   when any lattice (dim, L) of the job runs the lazy engine path
+                                  (hpcepm.model.paths.chooses_lazy(dim, L, precision)), the model part
+                                  gains "engine_path": paths.identity() | {"lazy_min_L": {"2": .., "3": ..}}
+                                  (the path's bits and the switch that says which lattices run it), so a
+                                  file written by the eager path at those sizes is refused, not mixed; a
+                                  job whose lattices all stay eager keeps its hash. Not the lattice list:
+                                  a pilot and the job it feeds (jobs/paper-2d-pilot.yaml, paper-2d.yaml)
+                                  share the hash while both have a lazy lattice. Adding a first lazy
+                                  lattice to an all-eager job changes the hash (another output file);
+                                  --refine still reads the all-eager file (Job.same_dynamics_hashes)
     yield warning                 gamma_max < gamma_y(x_min): the measured yield strain of the variant at
                                   the most brittle axis value of each dimension (smallest R, largest M);
                                   also when the analysis' plateau window (the last 20% of the grid)
@@ -67,7 +77,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from ..model import precisions, stops, variants
+from ..model import paths, precisions, stops, variants
 from ..model.sample import DEFAULT_GAMMA_MAX, SampleParams, precision_refusal
 from . import writer
 from .ensemble import ENSEMBLE_KEYS, Ensemble, parse_ensemble, parse_stop, sample_params
@@ -124,7 +134,10 @@ class Job:
     def model(self) -> dict[str, Any]:
         """The canonical model part: everything that changes an existing task's result."""
         revision = variants.get(self.variant).revision
-        extra = {"variant_revision": revision} if revision else {}
+        extra: dict[str, Any] = {"variant_revision": revision} if revision else {}
+        if any(paths.chooses_lazy(e.dim, L, self.precision) for e in self.ensembles for L in e.L):
+            switch = {"lazy_min_L": {str(d): n for d, n in sorted(paths.LAZY_MIN_L.items())}}
+            extra["engine_path"] = paths.identity() | switch
         return extra | {
             "schema": SCHEMA_VERSION,
             "variant": self.variant,
@@ -140,6 +153,14 @@ class Job:
     def model_hash(self) -> str:
         """sha256 hex of json.dumps(model(), sort_keys=True, separators=(',', ':'))."""
         return model_sha(self.model())
+
+    def same_dynamics_hashes(self) -> frozenset[str]:
+        """The hashes of result files whose rows have this model's dynamics, for reading them (--refine):
+        model_hash() and, for a job with an engine_path entry, the hash without it (the eager path: the
+        same triggers, counters and Delta n_max, other last bits). Never for writing into a file."""
+        model = self.model()
+        model.pop("engine_path", None)
+        return frozenset({self.model_hash(), model_sha(model)})
 
     def legacy_hashes(self) -> frozenset[str]:
         """The hashes hpcepm 0.1 gave this model: its dict had `threads` and no `precision` (float64),

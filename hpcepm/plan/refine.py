@@ -248,7 +248,7 @@ def refine(
         camp = read_results(result_files)
     except ResultFileError as e:
         raise RefineError(str(e)) from None
-    if camp.job_hash != job.model_hash():
+    if camp.job_hash not in job.same_dynamics_hashes():  # an all-eager pilot feeds a job with lazy L
         raise RefineError(
             f"{result_files[0]}: results of another job (job_hash {camp.job_hash[:12]}... != "
             f"{job.model_hash()[:12]}... of {job.source or job.name}): refine the job that wrote them"

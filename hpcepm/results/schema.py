@@ -310,7 +310,7 @@ def inspect(path: str | Path, info: JobInfo, tasks: Sequence[Any]) -> tuple[list
                 f"output {path}: holds results of another model "
                 f"(job_hash {old[:12]}... != {info.model_hash[:12]}...): the model part of the job "
                 + (f"differs from the file's job: {changed} (file -> this job)" if changed else
-                   "(variant, seed, grid, precision, ...) changed")
+                   _unchanged_text_note(info))
                 + "; use another output path, or restore the job that wrote it")
         grid, _ = grid_of(tasks)
         fgrid = f["grid/gamma"][:]
@@ -387,6 +387,24 @@ def model_changes(file_yaml: str, job_yaml: str) -> str:
     keys = sorted(was.keys() | now.keys())
     return ", ".join(f"{k} {was.get(k, '(none)')} -> {now.get(k, '(none)')}" for k in keys
                      if was.get(k) != now.get(k))
+
+
+def _unchanged_text_note(info: JobInfo) -> str:
+    """The refusal's words when no model key of the two job texts differs under this hpcepm: the file was
+    written by one whose model part differed; where this job runs the lazy engine path, most likely the
+    eager path at those sizes (the convention "engine path" of hpcepm.job.jobfile)."""
+    from ..job.jobfile import JobError, JobWarning, parse_job
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", JobWarning)
+            lazy = "engine_path" in parse_job(info.yaml_text, Path(os.sep), source="job").model()
+    except JobError:
+        lazy = False
+    if lazy:
+        return ("runs the lazy engine path at some of its lattices (model key engine_path), and the file "
+                "was written by another engine path or revision of it (an earlier hpcepm: the eager path)")
+    return "(variant, seed, grid, precision, ...) changed"
 
 
 def _accepted_hashes(info: JobInfo) -> frozenset[str]:
