@@ -513,12 +513,12 @@ def test_workers_memory_convention(tmp_path):
 
 @pytest.mark.parametrize("dim,L,precision,snaps,aval", [
     (2, 16, "float64", (), False), (2, 64, "float32", (0.05, 0.1), True), (2, 256, "float64", (0.1,), False),
-    (3, 16, "float32", (0.05,), False), (3, 24, "float64", (0.05, 0.1), True),
+    (3, 16, "float32", (0.05,), False), (3, 24, "float64", (0.05, 0.1), True), (3, 48, "float64", (), False),
 ])
 def test_checkpoint_size_convention(tmp_path, dim, L, precision, snaps, aval):
     """sidecar.checkpoint_bytes (the saved state, array by array, + 400 B per npz entry) bounds the real
     checkpoint file, within 10 % + 64 KiB (+ the records' bound): 2D and 3D, float64 and float32,
-    snapshots, avalanches."""
+    snapshots, avalanches, the lazy path (3D L = 48: its lazy_* entries)."""
     from hpcepm.model.engine import Simulation
     from hpcepm.model.memory import avalanche_bound
     from hpcepm.model.sample import SampleParams

@@ -209,14 +209,27 @@ def test_model_hash_formula(tmp_path: Path) -> None:
 
 def test_memory_per_worker_formula() -> None:
     """model/memory.py's held arrays (2D L = 1024, float64, plain kernel rows) plus the largest transient,
-    here the resume (the loaded state and one read buffer of its largest array)."""
+    here the resume (the loaded state and one read buffer of its largest array; on the lazy path, the
+    default there, the loaded state and the bound tables' temporaries, 66 N)."""
     p = SampleParams(dim=2, L=1024, R=0.5)
     N, n_half, k2, K1 = 1024**2, 1024 * 513, 2 * 1024**2 // 16, 201
     small = 16 * K1 + 8 * 2 * 1024
     held = (16 * N + 8 * N + 8 * k2 + 8 * k2 + 4 * N + small + 8 + (8 * N + 8 * n_half) + 8 * (N + 3 * n_half)
             + 16 * 1024 + (1 << 20))
     state = 16 * N + 8 * k2 + 4 * N + 8 + small + 16 * 1024 + (16 << 10)
-    assert memory_per_worker(p) == held + state + 8 * N
+    # the lazy path: blocks of 16 x 16 (NB = N / 256), segments of 16 (NS = N / 16), P = N / 512 pending
+    # events, room for 2 (P + N / 16) events of 40 bytes
+    NB, NS, P = N // 256, N // 16, N // 512
+    held_lazy = 8 * N + 40 * 2 * (P + N // 16) + 8 * N + 64 * NB + 72 * NS + 8 * 16
+    state_lazy = 8 * N + 40 * NB + 48 * NS + 16 * P
+    assert memory_per_worker(p) == held + held_lazy + state + state_lazy + 66 * N
+    eager = SampleParams(dim=2, L=1008, R=0.5)  # below paths.LAZY_MIN_L: the eager path
+    N, n_half, k2 = 1008**2, 1008 * 505, 2 * 1008**2 // 16
+    small = 16 * K1 + 8 * 2 * 1008
+    held = (16 * N + 8 * N + 8 * k2 + 8 * k2 + 4 * N + small + 8 + (8 * N + 8 * n_half) + 8 * (N + 3 * n_half)
+            + 16 * 1008 + (1 << 20))
+    state = 16 * N + 8 * k2 + 4 * N + 8 + small + 16 * 1008 + (16 << 10)
+    assert memory_per_worker(eager) == held + state + 8 * N
     # float32 (at most 2^18 sites, float32's max_sites): 2D L = 512, plain kernel rows too; 2 snapshots
     p32 = SampleParams(dim=2, L=512, R=0.5, precision="float32", snapshots=(0.1, 0.2))
     N, n_half, B = 512**2, 512 * 257, 65536

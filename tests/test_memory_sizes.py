@@ -26,6 +26,9 @@ from hpcepm.results import sidecar
 
 dim, L, precision, S = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], int(sys.argv[4])
 aval = sys.argv[5] == "1"
+if len(sys.argv) > 6:  # the lazy path's switch moved down, so that a small lattice runs it by default
+    from hpcepm.model import paths
+    paths.LAZY_MIN_L[dim] = int(sys.argv[6])
 def params(L):
     return SampleParams(dim=dim, L=L, R=0.3, gamma_max=1.0, dgamma=0.01, precision=precision,
                         snapshots=tuple(0.1 * (i + 1) for i in range(S)), avalanches=aval)
@@ -71,26 +74,45 @@ def _measure(*args) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("dim,L,precision,S,aval", [
-    (2, 256, "float64", 0, False), (2, 256, "float32", 2, True), (3, 24, "float64", 1, False),
+@pytest.mark.parametrize("dim,L,precision,S,aval,lazy_min", [
+    (2, 256, "float64", 0, False, None), (2, 256, "float32", 2, True, None),
+    (3, 24, "float64", 1, False, None), (3, 48, "float64", 1, False, None),
+    (2, 256, "float64", 0, False, 256),
 ])
-def test_memory_estimate_bounds_a_real_engine(dim, L, precision, S, aval):
+def test_memory_estimate_bounds_a_real_engine(dim, L, precision, S, aval, lazy_min, monkeypatch):
     """tracemalloc of a real engine (a run, a checkpoint written, the task resumed from it, its result):
     held after the run <= the declared held arrays, every phase's peak <= held + the largest transient
     (model.memory.worker_bytes), and the bound within 1.6 x of the measured peak. Without avalanche
     records (whose list is declared at its end-of-run bound), the declared arrays without the fixed
     allowance for small objects (SMALL_BYTES) are the measured held within 6 % + 64 KiB: an array the
     inventory forgets shows there, where the 1 MiB allowance would hide it in the bounds (measured
-    68.3 / 68.7 B per site at 2D L = 256, 459 / 438 at 3D L = 24)."""
+    68.3 / 68.7 B per site at 2D L = 256, 459 / 438 at 3D L = 24). The lazy path (3D L = 48 by default,
+    2D L = 256 with its switch moved down in both processes): its arrays are listed, and without the
+    event arrays' room to grow (lazy_events: not used by these runs) within 1.5 % + 64 KiB (measured
+    101.1 B per site held against 101.8 listed at 3D L = 48, 90.0 / 90.0 at 2D L = 256; the peak the
+    resume, where the lazy path's tables are built on the loaded state)."""
+    from hpcepm.model import paths
+
+    extra = ()
+    if lazy_min is not None:
+        monkeypatch.setitem(paths.LAZY_MIN_L, dim, lazy_min)
+        extra = (lazy_min,)
+    lazy = paths.chooses_lazy(dim, L, precision)
     p = SampleParams(dim=dim, L=L, R=0.3, gamma_max=1.0, dgamma=0.01, precision=precision,
                      snapshots=tuple(0.1 * (i + 1) for i in range(S)), avalanches=aval)
     arrays = mm.worker_arrays(p)
-    m = _measure(dim, L, precision, S, int(aval))
+    assert any(a.part == "lazy" for a in arrays) == lazy == (lazy_min is not None or L == 48)
+    m = _measure(dim, L, precision, S, int(aval), *extra)
     peak = max(m[k] for k in ("setup", "run", "checkpoint", "resume", "result"))
     assert m["held"] <= mm.held_bytes(arrays), (m, mm.held_bytes(arrays))
     if not aval:
         listed = mm.held_bytes(arrays) - mm.SMALL_BYTES
-        assert abs(listed - m["held"]) <= 0.06 * m["held"] + 64 * 1024, (listed, m["held"])
+        tol = 0.06
+        if lazy:
+            _, cap0, cap = mm.lazy_events(dim, L)
+            listed -= 40 * (cap - cap0)
+            tol = 0.015
+        assert abs(listed - m["held"]) <= tol * m["held"] + 64 * 1024, (listed, m["held"])
     assert peak <= mm.worker_bytes(p) <= 1.6 * peak, (m, mm.worker_bytes(p))
 
 

@@ -112,6 +112,33 @@ def test_memory_state_is_the_saved_state():
         assert sum(a.nbytes for a in state.values()) <= sum(decl.values())
 
 
+def test_memory_state_of_the_lazy_path_is_its_saved_state():
+    """The lazy path's lazy_* entries (3D L = 48, its default from there): sf, the per-block and the
+    per-segment arrays exactly, the pending events within their bound P, mid-run and at the end."""
+    from hpcepm.model import memory as engine_memory
+
+    p = SampleParams(dim=3, L=48, R=0.3, gamma_max=0.4, dgamma=0.01)
+    decl = {a.name: a.nbytes for a in engine_memory.state_arrays(p) if a.part == "lazy"}
+    period = engine_memory.lazy_events(3, 48)[0]
+    sim = Simulation(p, np.random.SeedSequence(3))
+    for g in (0.1, 0.2, 0.3):
+        sim.advance(g)
+        state = sim.save_state()
+        assert sim.path == "lazy" and int(state["path"]) == 1
+        nbytes = {k: v.nbytes for k, v in state.items()}
+        assert decl["lazy_sf"] == nbytes["lazy_sf"]
+        assert decl["lazy_S, _V, _keyU, _keyD, _smaxb (per block)"] == sum(
+            nbytes[f"lazy_{a}"] for a in ("S", "V", "keyU", "keyD", "smaxb"))
+        assert decl["lazy_eb, _umin, _lmin, _smax, _su, _sv (per segment)"] == sum(
+            nbytes[f"lazy_{a}"] for a in ("eb", "umin", "lmin", "smax", "su", "sv"))
+        assert state["lazy_ev_site"].size <= period
+        pending = decl["lazy_ev_site, lazy_ev_d (pending events)"]
+        assert nbytes["lazy_ev_site"] + nbytes["lazy_ev_d"] <= pending
+        big = sum(n for k, n in nbytes.items() if k.startswith("lazy_") and n > 64)
+        assert big <= sum(decl.values())
+        assert sum(nbytes.values()) <= sum(a.nbytes for a in engine_memory.state_arrays(p))
+
+
 def test_memory_peak_rss_within_15_percent(tmp_path):
     """The estimate against the peak RSS of a fresh worker-like process on 2D L = 512 (engine, FFT plan,
     a checkpoint written and read back): within 15 % (the larger sizes are in benchmarks/plan_validation)."""

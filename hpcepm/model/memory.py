@@ -21,6 +21,19 @@ A = avalanche_bound(N, gamma_max) avalanche records (with avalanches: true only)
                                                                 doubled rows 2 item N; planes 2 L item N
       fft        real buffer, complex half-spectrum, Ghat / N   item (N + 3 N_h)
       rows       row minima (engine, chunked FFT path)          16 N / L
+      lazy       only where paths.chooses_lazy(D, L, precision) (the lazy engine path, float64; it keeps
+                 every array above: its flushes are the FFT path's). b = BLOCK_SIDE[D], NB = N / b^D
+                 blocks, NS = N / b segments, P = N // PERIOD_DIV, cap = max(64, min(2 P, N),
+                 2 (P + k)) events (lazy_events: the capacity doubles when a step's events do not fit)
+                 sf         the field at the last flush         8 N
+                 events     ev_site, ev_c (3 x), ev_d (int64,   40 cap
+                            int64, float64)
+                 tables     TC, TW (float32)                    8 N
+                 blocks     S, V, keyU, keyD, smaxb, seg0;      64 NB
+                            scratch failb, blb
+                 segments   eb, umin, lmin, smax, su, sv,       72 NS
+                            segblk; scratch fail, candlb
+                 segoff     (int64)                             8 b^(D-1)
       small      Python objects, FFTW plan objects, counters    SMALL_BYTES
 
     transients (each on top of what is held then; the largest one counts)
@@ -29,13 +42,19 @@ A = avalanche_bound(N, gamma_max) avalanche records (with avalanches: true only)
                   the precision's setup_copy: 8 for float32, the float64 copy that is rounded)
       checkpoint  save_state's copies (the state, below) + its largest array once more (np.savez
                   writes each array through one buffer of at most NPY_BUFFER bytes)
-      resume      the loaded state + its largest array once more (np.load reads an array whole)
+      lazy tables bound_tables' float64 temporaries when the lazy path starts: LAZY_TABLE_TEMP N
+                  (0 on the eager path)
+      resume      the loaded state + its largest array once more (np.load reads an array whole), or
+                  + the lazy tables' temporaries where larger (the lazy path starts on the loaded state)
       result      a float64 temporary 8 N + twice the snapshot counts 4 S N and the records 40 A
                   (the Result, and its pickled copy sent to rank 0)
 
     state (save_state: what a checkpoint holds; state_bytes)
       2 item N + 8 x (each draw block) + 4 N (S + 1) + [8 N + 40 A | 8] + 16 K1 + 8 D L + 16 L
-      + STATE_SMALL (parameters, scalars, generator states)
+      + STATE_SMALL (parameters, scalars, generator states, `path`)
+      lazy: + 8 N (lazy_sf) + 40 NB (lazy_S, _V, _keyU, _keyD, _smaxb) + 48 NS (lazy_eb, _umin, _lmin,
+      _smax, _su, _sv) + 16 P (lazy_ev_site, lazy_ev_d: the pending events, at most P at a save, since a
+      step that passes P flushes); its scalars in STATE_SMALL
 
     worker_bytes = held + max(transients)
 
@@ -50,7 +69,11 @@ float64 (arrays 68.2 + 31 KiB), 63.1 at L = 512 (62.1 + 260 KiB: the chunked FFT
 largest transient was the checkpoint (+36.6 / +30.2 bytes per site), the setup +24 (standard), +29
 (force_balanced), +65 (force_balanced_copula, plus its 2.5 MB CDF tables), +8 more in float32. As RSS
 above the ~185 MB of Python, numba and FFTW: 58.7 / 35.9 bytes per site at 2D L = 2048 (float64 /
-float32; 0.1: 100.7), 69.0 / 47.7 at 3D L = 128 (0.1: 100.6).
+float32; 0.1: 100.7), 69.0 / 47.7 at 3D L = 128 (0.1: 100.6). The lazy path (tracemalloc, 3D L = 48, its
+default there, and 2D L = 256 with the switch moved down): held after a run 101.1 / 90.0 bytes per site
+(listed: 101.8 / 90.0 without the events' room to grow), the largest transient the resume (+84 / +92:
+the bound tables are built on the loaded state; bound_tables alone peaks 65 bytes per site above the
+float32 tables it returns, every L measured).
 """
 
 from __future__ import annotations
@@ -59,7 +82,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from . import precisions, variants
+from . import paths, precisions, variants
 
 LAYOUT_ROWS, LAYOUT_ROWS2, LAYOUT_PLANES = 0, 1, 2
 # The plane table holds 2 L N entries; used while it is <= PLANE_TABLE_MAX_BYTES, in 2D only for
@@ -82,6 +105,9 @@ STEP_FRACTION = 16
 # 256), and the bytes of one record in the recorder's Python list (a tuple of 5 numbers; measured 173).
 AVALANCHES_PER_SITE_STRAIN = 0.2
 PY_RECORD = 208
+# bound_tables' float64 temporaries (box extrema, midrange, half-range, their rounding) beyond the float32
+# tables it returns, per site (tracemalloc: 65.0-65.2 at 2D L = 256, 1024 and 3D L = 24, 48, 64).
+LAZY_TABLE_TEMP = 66
 SMALL_BYTES = 1 << 20  # held beside the arrays (measured 31 KiB at 2D L = 256, 260 KiB at L = 512)
 STATE_SMALL = 16 << 10  # the state's parameters (JSON), scalars and generator states
 NPY_BUFFER = 16 << 20  # numpy's write buffer of np.save / np.savez (numpy.lib.format.write_array)
@@ -166,7 +192,59 @@ def _held(dim: int, L: int, precision: str, snapshots: int, avalanches: bool, ra
         Array("fft", "real buffer, half-spectrum, Ghat / N", item * (N + 3 * n_half), H),
         Array("rows", "row minima", 2 * 8 * (N // L), H),
     ]
-    return out
+    return out + _lazy_held(dim, L, precision)
+
+
+def lazy_events(dim: int, L: int) -> tuple[int, int, int]:
+    """(P, the initial event capacity, its bound) of the lazy path (lazyfield.LazyField): the capacity
+    starts at max(64, min(2 P, N)) and doubles (or grows to the need) when a step's events do not fit;
+    the pending events are at most P + k (a step appends, then flushes past P), so the capacity stays
+    below max(initial, 2 (P + k)) for the largest step k allowed for."""
+    N = L**dim
+    period = max(1, N // paths.PERIOD_DIV)
+    cap0 = max(64, min(2 * period, N))
+    return period, cap0, max(cap0, 2 * (period + _largest_step(N)))
+
+
+def _lazy_sizes(dim: int, L: int) -> tuple[int, int, int, int, int]:
+    """(N, NB blocks of BLOCK_SIDE^D sites, NS segments of BLOCK_SIDE sites, P, the event capacity)."""
+    N, B = L**dim, paths.BLOCK_SIDE[dim]
+    period, _, cap = lazy_events(dim, L)
+    return N, N // B**dim, N // B, period, cap
+
+
+def _lazy_held(dim: int, L: int, precision: str) -> list[Array]:
+    """The lazy path's arrays beside the eager ones (which it keeps: its flushes are the FFT path's);
+    none where the sample runs the eager path (paths.chooses_lazy)."""
+    if not paths.chooses_lazy(dim, L, precision):
+        return []
+    N, NB, NS, _, cap = _lazy_sizes(dim, L)
+    B = paths.BLOCK_SIDE[dim]
+    H = "held"
+    return [
+        Array("lazy", "sf: the field at the last flush (float64)", 8 * N, H),
+        Array("lazy", "events ev_site, ev_c (3 x), ev_d", 40 * cap, H),
+        Array("lazy", "bound tables TC, TW (float32)", 2 * 4 * N, H),
+        Array("lazy", "per block S, V, keyU, keyD, smaxb, seg0; failb, blb", 8 * 8 * NB, H),
+        Array("lazy", "per segment eb, umin, lmin, smax, su, sv, segblk; fail, candlb", 9 * 8 * NS, H),
+        Array("lazy", "segoff", 8 * B ** (dim - 1), H),
+    ]
+
+
+def _lazy_state(dim: int, L: int, precision: str) -> list[Array]:
+    """The lazy_* entries of the saved state (LazyField.get_state): the per-block and per-segment arrays,
+    sf and the pending events (at most P at a save: a step that passes P flushes); scalars in
+    STATE_SMALL."""
+    if not paths.chooses_lazy(dim, L, precision):
+        return []
+    N, NB, NS, period, _ = _lazy_sizes(dim, L)
+    S = "state"
+    return [
+        Array("lazy", "lazy_sf", 8 * N, S),
+        Array("lazy", "lazy_S, _V, _keyU, _keyD, _smaxb (per block)", 5 * 8 * NB, S),
+        Array("lazy", "lazy_eb, _umin, _lmin, _smax, _su, _sv (per segment)", 6 * 8 * NS, S),
+        Array("lazy", "lazy_ev_site, lazy_ev_d (pending events)", 16 * period, S),
+    ]
 
 
 def _state(dim: int, L: int, precision: str, snapshots: int, avalanches: bool, random_thresholds: bool,
@@ -185,7 +263,7 @@ def _state(dim: int, L: int, precision: str, snapshots: int, avalanches: bool, r
         Array("recorder", "avalanche records", 40 * records if avalanches else 0, S),
         Array("recorder", "grid curves, line counts, line means", 16 * K1 + 8 * dim * L + 16 * L, S),
         Array("small", "parameters, scalars, generator states", STATE_SMALL, S),
-    ]
+    ] + _lazy_state(dim, L, precision)
 
 
 def _shape_of(params: Any) -> tuple:
@@ -230,12 +308,16 @@ def worker_arrays(params: Any) -> list[Array]:
     v = variants.get(variant)
     setup = (v.setup_per_site + precisions.get(precision).setup_copy) * N + v.setup_fixed
     result = 8 * N + 2 * (4 * S * N + (40 * records if aval else 0))
+    tables = LAZY_TABLE_TEMP * N if paths.chooses_lazy(dim, L, precision) else 0
     return held + state + [
         Array("setup", "the variant's start and temporaries (before the FFT buffers)", max(0, setup - fft),
               "setup"),
+        Array("lazy tables", "bound_tables' float64 temporaries (the lazy path's start)", tables,
+              "lazy tables"),
         Array("checkpoint", "save_state copies + one write buffer", state_total + min(largest, NPY_BUFFER),
               "checkpoint"),
-        Array("resume", "the loaded state + one read buffer", state_total + largest, "resume"),
+        Array("resume", "the loaded state + one read buffer, or the lazy tables' temporaries",
+              state_total + max(largest, tables), "resume"),
         Array("result", "float64 temporary, Result and its pickled copy", result, "result"),
     ]
 

@@ -17,8 +17,9 @@ Sizes (upper estimates, before the task runs; the pre-flight, hpcepm.campaign.pr
 ask here; each pinned by a test of the same name in tests/test_faults.py against real files):
 
     checkpoint size     the engine's saved state, array by array (hpcepm.model.memory.state_arrays:
-                        2 item N + the draw blocks + 4 N (S + 1) + ...), plus NPZ_ENTRY_BYTES for each
-                        of at most CKPT_ENTRIES entries (zip local and central headers, the .npy header)
+                        2 item N + the draw blocks + 4 N (S + 1) + ...; the lazy path's lazy_* arrays),
+                        plus NPZ_ENTRY_BYTES for each of at most CKPT_ENTRIES entries (+ LAZY_CKPT_ENTRIES
+                        on the lazy path; zip local and central headers, the .npy header)
     avalanche list      NPY_HEADER + AVALANCHE_DTYPE.itemsize (40 B) x the records of a task, at most
                         hpcepm.model.memory.avalanche_bound(N, gamma_max); 0 when the job keeps none
 
@@ -46,7 +47,8 @@ log = logging.getLogger("hpcepm.store")
 
 _RESERVED = "_hpcepm_"
 NPZ_ENTRY_BYTES = 400  # zip local header + central record (zip64 extras), the .npy header: ~300 measured
-CKPT_ENTRIES = 48  # save_state's entries (41 today) and the two reserved ones, with room to spare
+CKPT_ENTRIES = 48  # save_state's entries (42 today) and the two reserved ones, with room to spare
+LAZY_CKPT_ENTRIES = 32  # the lazy path's lazy_* entries on top (23 today: lazyfield.LazyField.get_state)
 NPY_HEADER = 128  # the .npy header of np.save (magic, version, dict, padding to 64 bytes)
 
 
@@ -196,7 +198,9 @@ def checkpoint_bytes(params: Any) -> int:
     """Upper estimate of one task's checkpoint file for `params` (a SampleParams; module docstring)."""
     from ..model.memory import state_arrays
 
-    return sum(a.nbytes for a in state_arrays(params)) + CKPT_ENTRIES * NPZ_ENTRY_BYTES
+    arrays = state_arrays(params)
+    entries = CKPT_ENTRIES + (LAZY_CKPT_ENTRIES if any(a.part == "lazy" for a in arrays) else 0)
+    return sum(a.nbytes for a in arrays) + entries * NPZ_ENTRY_BYTES
 
 
 def avalanche_bytes(params: Any) -> int:
