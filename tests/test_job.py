@@ -210,7 +210,7 @@ def test_model_hash_formula(tmp_path: Path) -> None:
 def test_memory_per_worker_formula() -> None:
     """model/memory.py's held arrays (2D L = 1024, float64, plain kernel rows) plus the largest transient,
     here the resume (the loaded state and one read buffer of its largest array; on the lazy path, the
-    default there, the loaded state and the bound tables' temporaries, 66 N)."""
+    default there, the loaded state and the bound tables' temporaries, 67 N)."""
     p = SampleParams(dim=2, L=1024, R=0.5)
     N, n_half, k2, K1 = 1024**2, 1024 * 513, 2 * 1024**2 // 16, 201
     small = 16 * K1 + 8 * 2 * 1024
@@ -218,11 +218,11 @@ def test_memory_per_worker_formula() -> None:
             + 16 * 1024 + (1 << 20))
     state = 16 * N + 8 * k2 + 4 * N + 8 + small + 16 * 1024 + (16 << 10)
     # the lazy path: blocks of 16 x 16 (NB = N / 256), segments of 16 (NS = N / 16), P = N / 512 pending
-    # events, room for 2 (P + N / 16) events of 40 bytes
+    # events, room for 2 (P + N / 16) events of 40 bytes, near tables of 256 x 27 x 16 float32 pairs
     NB, NS, P = N // 256, N // 16, N // 512
-    held_lazy = 8 * N + 40 * 2 * (P + N // 16) + 8 * N + 64 * NB + 72 * NS + 8 * 16
-    state_lazy = 8 * N + 40 * NB + 48 * NS + 16 * P
-    assert memory_per_worker(p) == held + held_lazy + state + state_lazy + 66 * N
+    held_lazy = 8 * N + 40 * 2 * (P + N // 16) + 8 * N + 8 * 256 * 27 * 16 + 64 * NB + 88 * NS + 8 * 16
+    state_lazy = 8 * N + 40 * NB + 64 * NS + 16 * P
+    assert memory_per_worker(p) == held + held_lazy + state + state_lazy + 67 * N
     eager = SampleParams(dim=2, L=1008, R=0.5)  # below paths.LAZY_MIN_L: the eager path
     N, n_half, k2 = 1008**2, 1008 * 505, 2 * 1008**2 // 16
     small = 16 * K1 + 8 * 2 * 1008

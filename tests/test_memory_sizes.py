@@ -89,7 +89,7 @@ def test_memory_estimate_bounds_a_real_engine(dim, L, precision, S, aval, lazy_m
     68.3 / 68.7 B per site at 2D L = 256, 459 / 438 at 3D L = 24). The lazy path (3D L = 48 by default,
     2D L = 256 with its switch moved down in both processes): its arrays are listed, and without the
     event arrays' room to grow (lazy_events: not used by these runs) within 1.5 % + 64 KiB (measured
-    101.1 B per site held against 101.8 listed at 3D L = 48, 90.0 / 90.0 at 2D L = 256; the peak the
+    111.1 B per site held against 111.8 listed at 3D L = 48, 104.4 / 104.5 at 2D L = 256; the peak the
     resume, where the lazy path's tables are built on the loaded state)."""
     from hpcepm.model import paths
 

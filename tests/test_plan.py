@@ -129,8 +129,8 @@ def test_memory_state_of_the_lazy_path_is_its_saved_state():
         assert decl["lazy_sf"] == nbytes["lazy_sf"]
         assert decl["lazy_S, _V, _keyU, _keyD, _smaxb (per block)"] == sum(
             nbytes[f"lazy_{a}"] for a in ("S", "V", "keyU", "keyD", "smaxb"))
-        assert decl["lazy_eb, _umin, _lmin, _smax, _su, _sv (per segment)"] == sum(
-            nbytes[f"lazy_{a}"] for a in ("eb", "umin", "lmin", "smax", "su", "sv"))
+        assert decl["lazy_eb, _umin, _lmin, _smax, _su, _sv, _nS, _nV (per segment)"] == sum(
+            nbytes[f"lazy_{a}"] for a in ("eb", "umin", "lmin", "smax", "su", "sv", "nS", "nV"))
         assert state["lazy_ev_site"].size <= period
         pending = decl["lazy_ev_site, lazy_ev_d (pending events)"]
         assert nbytes["lazy_ev_site"] + nbytes["lazy_ev_d"] <= pending

@@ -29,10 +29,11 @@ A = avalanche_bound(N, gamma_max) avalanche records (with avalanches: true only)
                  events     ev_site, ev_c (3 x), ev_d (int64,   40 cap
                             int64, float64)
                  tables     TC, TW (float32)                    8 N
+                 near       NC, NW (float32)                    8 b^D 27 b^(D-1)
                  blocks     S, V, keyU, keyD, smaxb, seg0;      64 NB
                             scratch failb, blb
-                 segments   eb, umin, lmin, smax, su, sv,       72 NS
-                            segblk; scratch fail, candlb
+                 segments   eb, umin, lmin, smax, su, sv, nS,   88 NS
+                            nV, segblk; scratch fail, candlb
                  segoff     (int64)                             8 b^(D-1)
       small      Python objects, FFTW plan objects, counters    SMALL_BYTES
 
@@ -42,7 +43,8 @@ A = avalanche_bound(N, gamma_max) avalanche records (with avalanches: true only)
                   the precision's setup_copy: 8 for float32, the float64 copy that is rounded)
       checkpoint  save_state's copies (the state, below) + its largest array once more (np.savez
                   writes each array through one buffer of at most NPY_BUFFER bytes)
-      lazy tables bound_tables' float64 temporaries when the lazy path starts: LAZY_TABLE_TEMP N
+      lazy tables the float64 temporaries of the lazy path's tables when it starts: the larger of
+                  bound_tables' LAZY_TABLE_TEMP N and near_tables' NEAR_TABLE_TEMP 8 b^D 27 b^D
                   (0 on the eager path)
       resume      the loaded state + its largest array once more (np.load reads an array whole), or
                   + the lazy tables' temporaries where larger (the lazy path starts on the loaded state)
@@ -52,9 +54,9 @@ A = avalanche_bound(N, gamma_max) avalanche records (with avalanches: true only)
     state (save_state: what a checkpoint holds; state_bytes)
       2 item N + 8 x (each draw block) + 4 N (S + 1) + [8 N + 40 A | 8] + 16 K1 + 8 D L + 16 L
       + STATE_SMALL (parameters, scalars, generator states, `path`)
-      lazy: + 8 N (lazy_sf) + 40 NB (lazy_S, _V, _keyU, _keyD, _smaxb) + 48 NS (lazy_eb, _umin, _lmin,
-      _smax, _su, _sv) + 16 P (lazy_ev_site, lazy_ev_d: the pending events, at most P at a save, since a
-      step that passes P flushes); its scalars in STATE_SMALL
+      lazy: + 8 N (lazy_sf) + 40 NB (lazy_S, _V, _keyU, _keyD, _smaxb) + 64 NS (lazy_eb, _umin, _lmin,
+      _smax, _su, _sv, _nS, _nV) + 16 P (lazy_ev_site, lazy_ev_d: the pending events, at most P at a save,
+      since a step that passes P flushes); its scalars in STATE_SMALL
 
     worker_bytes = held + max(transients)
 
@@ -70,10 +72,10 @@ largest transient was the checkpoint (+36.6 / +30.2 bytes per site), the setup +
 (force_balanced), +65 (force_balanced_copula, plus its 2.5 MB CDF tables), +8 more in float32. As RSS
 above the ~185 MB of Python, numba and FFTW: 58.7 / 35.9 bytes per site at 2D L = 2048 (float64 /
 float32; 0.1: 100.7), 69.0 / 47.7 at 3D L = 128 (0.1: 100.6). The lazy path (tracemalloc, 3D L = 48, its
-default there, and 2D L = 256 with the switch moved down): held after a run 101.1 / 90.0 bytes per site
-(listed: 101.8 / 90.0 without the events' room to grow), the largest transient the resume (+84 / +92:
-the bound tables are built on the loaded state; bound_tables alone peaks 65 bytes per site above the
-float32 tables it returns, every L measured).
+default there, and 2D L = 256 with the switch moved down): held after a run 111.1 / 104.4 bytes per site
+(listed: 111.8 / 104.5 without the events' room to grow), the largest transient the resume (+87 at 3D
+L = 48: the tables are built on the loaded state; bound_tables alone peaks 66 bytes per site above the
+float32 tables it returns, every L measured; near_tables' fixed 29.5 MiB in 2D is the 2D L = 256 peak).
 """
 
 from __future__ import annotations
@@ -106,8 +108,11 @@ STEP_FRACTION = 16
 AVALANCHES_PER_SITE_STRAIN = 0.2
 PY_RECORD = 208
 # bound_tables' float64 temporaries (box extrema, midrange, half-range, their rounding) beyond the float32
-# tables it returns, per site (tracemalloc: 65.0-65.2 at 2D L = 256, 1024 and 3D L = 24, 48, 64).
-LAZY_TABLE_TEMP = 66
+# tables it returns, per site (tracemalloc: 66.01-66.09 at 2D L = 256, 1024, 2048 and 3D L = 48, 64); and
+# near_tables' (a float64 value per (source phase, neighbour block, segment, site): b^D 27 b^D of them,
+# whatever L), in units of that array: 2.2 in 2D (29.5 MiB), 2.7 in 3D (2.25 MiB), measured alike.
+LAZY_TABLE_TEMP = 67
+NEAR_TABLE_TEMP = 3
 SMALL_BYTES = 1 << 20  # held beside the arrays (measured 31 KiB at 2D L = 256, 260 KiB at L = 512)
 STATE_SMALL = 16 << 10  # the state's parameters (JSON), scalars and generator states
 NPY_BUFFER = 16 << 20  # numpy's write buffer of np.save / np.savez (numpy.lib.format.write_array)
@@ -225,8 +230,10 @@ def _lazy_held(dim: int, L: int, precision: str) -> list[Array]:
         Array("lazy", "sf: the field at the last flush (float64)", 8 * N, H),
         Array("lazy", "events ev_site, ev_c (3 x), ev_d", 40 * cap, H),
         Array("lazy", "bound tables TC, TW (float32)", 2 * 4 * N, H),
+        Array("lazy", "near tables NC, NW (float32)", 2 * 4 * B**dim * 27 * B ** (dim - 1), H),
         Array("lazy", "per block S, V, keyU, keyD, smaxb, seg0; failb, blb", 8 * 8 * NB, H),
-        Array("lazy", "per segment eb, umin, lmin, smax, su, sv, segblk; fail, candlb", 9 * 8 * NS, H),
+        Array("lazy", "per segment eb, umin, lmin, smax, su, sv, nS, nV, segblk; fail, candlb", 11 * 8 * NS,
+              H),
         Array("lazy", "segoff", 8 * B ** (dim - 1), H),
     ]
 
@@ -242,7 +249,7 @@ def _lazy_state(dim: int, L: int, precision: str) -> list[Array]:
     return [
         Array("lazy", "lazy_sf", 8 * N, S),
         Array("lazy", "lazy_S, _V, _keyU, _keyD, _smaxb (per block)", 5 * 8 * NB, S),
-        Array("lazy", "lazy_eb, _umin, _lmin, _smax, _su, _sv (per segment)", 6 * 8 * NS, S),
+        Array("lazy", "lazy_eb, _umin, _lmin, _smax, _su, _sv, _nS, _nV (per segment)", 8 * 8 * NS, S),
         Array("lazy", "lazy_ev_site, lazy_ev_d (pending events)", 16 * period, S),
     ]
 
@@ -308,12 +315,15 @@ def worker_arrays(params: Any) -> list[Array]:
     v = variants.get(variant)
     setup = (v.setup_per_site + precisions.get(precision).setup_copy) * N + v.setup_fixed
     result = 8 * N + 2 * (4 * S * N + (40 * records if aval else 0))
-    tables = LAZY_TABLE_TEMP * N if paths.chooses_lazy(dim, L, precision) else 0
+    tables = 0
+    if paths.chooses_lazy(dim, L, precision):  # bound_tables, then near_tables (which holds no L-sized array)
+        b = paths.BLOCK_SIDE[dim]
+        tables = max(LAZY_TABLE_TEMP * N, NEAR_TABLE_TEMP * 8 * b**dim * 27 * b**dim)
     return held + state + [
         Array("setup", "the variant's start and temporaries (before the FFT buffers)", max(0, setup - fft),
               "setup"),
-        Array("lazy tables", "bound_tables' float64 temporaries (the lazy path's start)", tables,
-              "lazy tables"),
+        Array("lazy tables", "bound_tables' or near_tables' float64 temporaries (the lazy path's start)",
+              tables, "lazy tables"),
         Array("checkpoint", "save_state copies + one write buffer", state_total + min(largest, NPY_BUFFER),
               "checkpoint"),
         Array("resume", "the loaded state + one read buffer, or the lazy tables' temporaries",
