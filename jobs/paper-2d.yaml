@@ -23,7 +23,8 @@
 #   L = 256: 0.80 s per sample, 6.7 core-hours   L = 512: 12 s, 32       L = 1024: 103 s, 215
 #   L = 2048: 20 min, 1.5e3 (3.6e2 .. 1.2e4)     L = 4096: 12.3 h, 2.9e4 (5.4e3 .. 3.0e5)
 #   total 3.0e4 core-hours (5.9e3 .. 3.1e5); one 128-core node: 9.9 d of computing, 9 requeues;
-#   1.6 GiB per worker (202 GiB per node), result file 180 MiB, 56 GiB of checkpoints.
+#   3.3 GiB per worker (426 GiB per node: the lazy path; eager 1.8 GiB), result file 180 MiB, 66 GiB of
+#   checkpoints.
 #   L = 4096: 96 min per core sample, 4.5 d per high-wing one (2.6e4 of the total: full runs are priced
 #   eager until a gamma_max ratio is measured). Before the lazy path: 5.6e4 (6.3e3 .. 1.9e6), 18 d.
 #   Before: every sample run to gamma_max, 2.8e5 core-hours (6.0e4 .. 1.4e6), 92 d; with the stop rules

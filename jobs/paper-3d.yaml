@@ -26,7 +26,8 @@
 #   L = 104: 2.2 min, 488                        L = 128: 8.7 min, 993   L = 164: 81 min, 3.9e3 (6.2e2 .. 2.6e4)
 #   total 5.7e3 core-hours (1.1e3 .. 3.3e4); one 128-core node: 44 h of computing, 1 requeue (before the
 #   lazy path: 1.25e4 (2.3e3 .. 7.1e4), 4 d, 4 requeues);
-#   0.6 GiB per worker (73 GiB per node), result file 295 MiB, 15 GiB of checkpoints.
+#   1.2 GiB per worker (157 GiB per node: the lazy path; eager 0.7 GiB), result file 296 MiB, 24 GiB of
+#   checkpoints.
 #   Before: every sample run to gamma_max, 6.2e4 core-hours (1.3e4 .. 3.3e5), 20 d; with the stop rules
 #   and the paper's counts on the high wings, 1.8e4.
 # Error forecast (`hpcepm-campaign jobs/paper-3d.yaml --plan`: packaged measurements at 3D L = 8 / 16,
