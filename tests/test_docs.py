@@ -148,3 +148,22 @@ def test_version_is_declared_once_and_current() -> None:
     declared = re.search(r'^version = "([^"]+)"$', (ROOT / "pyproject.toml").read_text(), re.M)[1]
     assert hpcepm.__version__ == declared
     assert tuple(int(x) for x in declared.split(".")[:2]) >= (0, 3)
+
+
+def test_interfaces_names_every_saved_state_entry_of_the_lazy_path() -> None:
+    """docs/INTERFACES.md lists the engine's `path` entry and every `lazy_*` entry of a lazy state (2D
+    L = 32 forced lazy with blocks of 4), and no lazy_* name the engine does not save."""
+    import numpy as np
+
+    from hpcepm.model.engine import Simulation
+    from hpcepm.model.sample import SampleParams
+
+    text = (ROOT / "docs" / "INTERFACES.md").read_text()
+    sim = Simulation(SampleParams(dim=2, L=32, R=0.3, gamma_max=0.1, dgamma=0.01), np.random.SeedSequence(1),
+                     path="lazy", lazy_options={"block": 4})
+    sim.advance(0.05)
+    state = sim.save_state()
+    saved = {k for k in state if k.startswith("lazy_")}
+    named = set(re.findall(r"`(lazy_\w+)`", text))
+    assert "`path`" in text and int(state["path"]) == 1
+    assert saved == named, (sorted(saved - named), sorted(named - saved))

@@ -648,6 +648,18 @@ def test_engine_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert _job(tmp_path).model_hash() == MAIN_HASH_BASE
 
 
+def test_engine_path_identity_covers_every_constant_of_paths(tmp_path: Path) -> None:
+    # docs/ARCHITECTURE.md, "An engine path": every constant of hpcepm.model.paths that steers the lazy
+    # path's decisions is in the model part of a lazy job (identity() or the switch): a new constant
+    # must be added there or named here as one that changes no bit.
+    from hpcepm.model import paths
+
+    changes_no_bit = {"EAGER", "LAZY", "PATHS"}
+    consts = {k for k, v in vars(paths).items() if k.isupper() and not callable(v)} - changes_no_bit
+    entry = _job(tmp_path, ensembles=[_ens(L=[1024])]).model()["engine_path"]
+    assert {k.lower() for k in consts} == {k.lower() for k in entry}, (sorted(consts), sorted(entry))
+
+
 def test_default_gamma_max() -> None:
     # Convention (default gamma_max): 2.0, past every measured mean yield strain (<= 1 as R -> 0), so the
     # analysis' plateau window (the last 20%) starts after yielding for every declared variant.
