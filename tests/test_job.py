@@ -209,14 +209,27 @@ def test_model_hash_formula(tmp_path: Path) -> None:
 
 def test_memory_per_worker_formula() -> None:
     """model/memory.py's held arrays (2D L = 1024, float64, plain kernel rows) plus the largest transient,
-    here the resume (the loaded state and one read buffer of its largest array)."""
+    here the resume (the loaded state and one read buffer of its largest array; on the lazy path, the
+    default there, the loaded state and the bound tables' temporaries, 67 N)."""
     p = SampleParams(dim=2, L=1024, R=0.5)
     N, n_half, k2, K1 = 1024**2, 1024 * 513, 2 * 1024**2 // 16, 201
     small = 16 * K1 + 8 * 2 * 1024
     held = (16 * N + 8 * N + 8 * k2 + 8 * k2 + 4 * N + small + 8 + (8 * N + 8 * n_half) + 8 * (N + 3 * n_half)
             + 16 * 1024 + (1 << 20))
     state = 16 * N + 8 * k2 + 4 * N + 8 + small + 16 * 1024 + (16 << 10)
-    assert memory_per_worker(p) == held + state + 8 * N
+    # the lazy path: blocks of 16 x 16 (NB = N / 256), segments of 16 (NS = N / 16), P = N / 512 pending
+    # events, room for 2 (P + N / 16) events of 40 bytes, near tables of 256 x 27 x 16 float32 pairs
+    NB, NS, P = N // 256, N // 16, N // 512
+    held_lazy = 8 * N + 40 * 2 * (P + N // 16) + 8 * N + 8 * 256 * 27 * 16 + 64 * NB + 88 * NS + 8 * 16
+    state_lazy = 8 * N + 40 * NB + 64 * NS + 16 * P
+    assert memory_per_worker(p) == held + held_lazy + state + state_lazy + 67 * N
+    eager = SampleParams(dim=2, L=1008, R=0.5)  # below paths.LAZY_MIN_L: the eager path
+    N, n_half, k2 = 1008**2, 1008 * 505, 2 * 1008**2 // 16
+    small = 16 * K1 + 8 * 2 * 1008
+    held = (16 * N + 8 * N + 8 * k2 + 8 * k2 + 4 * N + small + 8 + (8 * N + 8 * n_half) + 8 * (N + 3 * n_half)
+            + 16 * 1008 + (1 << 20))
+    state = 16 * N + 8 * k2 + 4 * N + 8 + small + 16 * 1008 + (16 << 10)
+    assert memory_per_worker(eager) == held + state + 8 * N
     # float32 (at most 2^18 sites, float32's max_sites): 2D L = 512, plain kernel rows too; 2 snapshots
     p32 = SampleParams(dim=2, L=512, R=0.5, precision="float32", snapshots=(0.1, 0.2))
     N, n_half, B = 512**2, 512 * 257, 65536
@@ -581,6 +594,70 @@ def test_variant_revision(tmp_path: Path) -> None:
     rt = _job(tmp_path, _with(variant="random_thresholds", ensembles=ens))
     assert rt.model()["variant_revision"] == 2
     assert "variant_revision" not in _job(tmp_path).model()
+
+
+# Model hashes on main before the engine path joined the model part (hpcepm 0.2's, measured there).
+MAIN_HASH_BASE = "78e32ce39d48f4822f74972954ad5ca2649c5f405c9395f61127c7ff32011024"
+MAIN_HASH_SHIPPED = {"smoke": "1500c55ccea7fd6ac02addc06e37d8e751923f5192676d8e0b4960e576ba58d4",
+                     "2d": "508d1a61cf2f5e0b45884ccfcdde4a6ffee64fe44700240594526690850be48e",
+                     "3d": "d7e6b7fdbf02c29b99a30fbc5bf654e8694e6a0111775e79048657d9de500715",
+                     "paper-2d": "beed74b0228b97c478e0eda22968f6c52691979f35c39f9fe4d4debbdeba11d8",
+                     "paper-3d": "208d1320f621bf2f61b10f35120c12863e3aee8aa7ac62092db8fe8e8514beac"}
+
+
+def test_engine_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Convention (engine path): a job with a lattice that runs the lazy path gains "engine_path" =
+    # paths.identity() | the switch, so an eager-path file at those sizes is refused; every all-eager job
+    # keeps the hash it had before (pinned against main's hashes).
+    from hpcepm.model import paths
+
+    assert _job(tmp_path).model_hash() == MAIN_HASH_BASE and "engine_path" not in _job(tmp_path).model()
+    for name in ("smoke", "2d", "3d"):
+        assert load_job(JOBS / f"{name}.yaml").model_hash() == MAIN_HASH_SHIPPED[name], name
+    entry = paths.identity() | {"lazy_min_L": {"2": 1024, "3": 48}}
+    lazy = _job(tmp_path, ensembles=[_ens(L=[8, 1024])])
+    assert lazy.model()["engine_path"] == entry and lazy.model_hash() != MAIN_HASH_BASE
+    # the rule, not the lattice list: more lazy lattices (or a 3D one) keep the hash
+    more = _job(tmp_path, ensembles=[_ens(L=[8, 1024, 2048]), {"dim": 3, "L": 48, "R": 0.5, "samples": 1}])
+    assert more.model_hash() == lazy.model_hash()
+    assert _job(tmp_path, ensembles=[{"dim": 3, "L": 48, "R": 0.5, "samples": 1}]).model_hash() == \
+        lazy.model_hash()
+    # lattices the lazy path cannot run stay eager: L not a multiple of the block side, float32, L < min
+    assert "engine_path" not in _job(tmp_path, ensembles=[_ens(L=[1032])]).model()
+    f32 = [{"dim": 3, "L": 48, "R": 0.5, "samples": 1}]
+    assert "engine_path" not in _job(tmp_path, _with(precision="float32", ensembles=f32)).model()
+    small3 = [{"dim": 3, "L": 44, "R": 0.5, "samples": 1}]
+    assert "engine_path" not in _job(tmp_path, ensembles=small3).model()
+    # the paper jobs change their hash, and still share it with their pilots
+    for d in (2, 3):
+        paper = load_job(JOBS / f"paper-{d}d.yaml")
+        assert paper.model()["engine_path"] == entry
+        assert paper.model_hash() != MAIN_HASH_SHIPPED[f"paper-{d}d"]
+        assert load_job(JOBS / f"paper-{d}d-pilot.yaml").model_hash() == paper.model_hash()
+        # --refine reads an all-eager pilot's file (the same dynamics): the old hash is among those
+        assert paper.same_dynamics_hashes() == {paper.model_hash(), MAIN_HASH_SHIPPED[f"paper-{d}d"]}
+        assert not paper.accepts_hash(MAIN_HASH_SHIPPED[f"paper-{d}d"])  # but never written into
+    assert _job(tmp_path).same_dynamics_hashes() == {MAIN_HASH_BASE}
+    # a constant that moves the lazy path's bits, or its switch, moves the hash of lazy jobs only
+    lazy_hash = lazy.model_hash()  # Job.model() reads paths' constants at each call
+    monkeypatch.setattr(paths, "PERIOD_DIV", 2 * paths.PERIOD_DIV)
+    assert lazy.model_hash() != lazy_hash
+    monkeypatch.undo()
+    monkeypatch.setitem(paths.LAZY_MIN_L, 3, 64)
+    assert lazy.model_hash() != lazy_hash
+    assert _job(tmp_path).model_hash() == MAIN_HASH_BASE
+
+
+def test_engine_path_identity_covers_every_constant_of_paths(tmp_path: Path) -> None:
+    # docs/ARCHITECTURE.md, "An engine path": every constant of hpcepm.model.paths that steers the lazy
+    # path's decisions is in the model part of a lazy job (identity() or the switch): a new constant
+    # must be added there or named here as one that changes no bit.
+    from hpcepm.model import paths
+
+    changes_no_bit = {"EAGER", "LAZY", "PATHS"}
+    consts = {k for k, v in vars(paths).items() if k.isupper() and not callable(v)} - changes_no_bit
+    entry = _job(tmp_path, ensembles=[_ens(L=[1024])]).model()["engine_path"]
+    assert {k.lower() for k in consts} == {k.lower() for k in entry}, (sorted(consts), sorted(entry))
 
 
 def test_default_gamma_max() -> None:
