@@ -141,15 +141,14 @@ def report(rows: list[dict]) -> str:
 
 
 def _model_eager(dim: int, L: int, R: float, stop: str) -> float:
-    """The packaged cost model's eager seconds per sample at (dim, L, R, stop), gamma_max 2."""
-    import inspect
-
+    """The packaged cost model's eager seconds per sample at (dim, L, R, stop), gamma_max 2: its lazy /
+    eager ratio table left out (CostModel.path_factor is then 1)."""
     from hpcepm.plan.calibrate import PACKAGED
     from hpcepm.plan.costmodel import CostModel
 
     cm = CostModel.load(PACKAGED)
-    kw = {"path": "eager"} if "path" in inspect.signature(cm.predict).parameters else {}
-    return float(cm.predict(dim, L, R, 2.0, stop=stop, **kw).seconds)
+    cm.paths = {}
+    return float(cm.predict(dim, L, R, 2.0, stop=stop).seconds)
 
 
 if __name__ == "__main__":

@@ -87,44 +87,69 @@ def bound_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:
     b = (geo.b0, geo.b1, geo.b2)
     m = (geo.m0, geo.m1, geo.m2)
     g3 = np.asarray(g, dtype=np.float64).reshape(n)
-    idx = [(b[ax] * np.arange(m[ax])[None, :] - np.arange(b[ax])[:, None]) % n[ax] for ax in range(3)]
-    ext = []
-    for sign in (1.0, -1.0):  # box max of G, then of -G (the box min)
+    box = []
+    for sign in (1.0, -1.0):  # box max of G, then of -G (the box min); 24 bytes per site at most
         a = sign * g3
         a[0, 0, 0] = -np.inf  # the source itself is left out: a step syncs its sources' segments
-        for ax in range(3):  # box max over [o, o + b) on each axis in turn (periodic)
-            acc = a.copy()
-            for t in range(1, b[ax]):
-                np.maximum(acc, np.roll(a, -t, axis=ax), out=acc)
-            a = acc
-        T = a[idx[0][:, None, None, :, None, None], idx[1][None, :, None, None, :, None],
-              idx[2][None, None, :, None, None, :]]
-        ext.append(sign * np.ascontiguousarray(T).reshape(-1))
-    hi, lo = ext
-    tc = 0.5 * (hi + lo)
-    tw = 0.5 * (hi - lo)
-    tw = tw + np.spacing(np.abs(tc) + tw)  # the rounding of the two lines above
+        box.append(_box_max(a, b))
+    hi_box, lo_box = box
     # the blocks at offsets dq in {-1, 0, 1}^D get the per-segment near tables instead (near_tables)
-    near = np.ones((b[0], b[1], b[2], m[0], m[1], m[2]), dtype=bool)
+    near = np.ones(m, dtype=bool)
     for ax in range(3):
         sel = np.zeros(m[ax], dtype=bool)
         sel[[0, 1 % m[ax], -1]] = True
         if ax == 0 and n[0] == 1:
             sel[:] = True
-        shape = [1] * 6
-        shape[3 + ax] = m[ax]
+        shape = [1] * 3
+        shape[ax] = m[ax]
         near &= sel.reshape(shape)
-    near = near.reshape(-1)
-    tc[near] = 0.0
-    tw[near] = 0.0
-    # float32 (half the memory traffic of the bound updates, which read both tables for every block and
-    # event): TC rounded to nearest, TW widened by that rounding and rounded up
-    tc32 = tc.astype(np.float32)
-    w = tw + np.abs(tc - tc32.astype(np.float64))
-    tw32 = w.astype(np.float32)
-    low = tw32.astype(np.float64) < w
-    tw32[low] = np.nextafter(tw32[low], np.float32(np.inf))
+    NB = m[0] * m[1] * m[2]
+    tc32 = np.empty(b[0] * b[1] * b[2] * NB, dtype=np.float32)
+    tw32 = np.empty_like(tc32)
+    ph = 0
+    for p0 in range(b[0]):  # one source phase at a time: NB entries of float64 temporaries
+        for p1 in range(b[1]):
+            for p2 in range(b[2]):
+                ix = np.ix_(*[(b[ax] * np.arange(m[ax]) - p) % n[ax] for ax, p in enumerate((p0, p1, p2))])
+                hi, lo = hi_box[ix], -lo_box[ix]
+                tc = 0.5 * (hi + lo)
+                tw = 0.5 * (hi - lo)
+                tw = tw + np.spacing(np.abs(tc) + tw)  # the rounding of the two lines above
+                tc[near] = 0.0
+                tw[near] = 0.0
+                # float32 (half the memory traffic of the bound updates, which read both tables for
+                # every block and event): TC rounded to nearest, TW widened by that and rounded up
+                c32 = tc.astype(np.float32)
+                w = tw + np.abs(tc - c32.astype(np.float64))
+                w32 = w.astype(np.float32)
+                low = w32.astype(np.float64) < w
+                w32[low] = np.nextafter(w32[low], np.float32(np.inf))
+                tc32[ph * NB:(ph + 1) * NB] = c32.reshape(-1)
+                tw32[ph * NB:(ph + 1) * NB] = w32.reshape(-1)
+                ph += 1
     return tc32, tw32
+
+
+def _box_max(a: np.ndarray, b: tuple[int, int, int]) -> np.ndarray:
+    """a[o] <- max over t in [0, b) per axis of a[o + t] (periodic), in place, one copy at a time."""
+    for ax in range(3):
+        if b[ax] == 1:
+            continue
+        src = a.copy()
+        L = a.shape[ax]
+        for t in range(1, b[ax]):
+            head = [slice(None)] * 3
+            head[ax] = slice(0, L - t)
+            tail = [slice(None)] * 3
+            tail[ax] = slice(L - t, L)
+            fwd = [slice(None)] * 3
+            fwd[ax] = slice(t, L)
+            wrap = [slice(None)] * 3
+            wrap[ax] = slice(0, t)
+            np.maximum(a[tuple(head)], src[tuple(fwd)], out=a[tuple(head)])
+            np.maximum(a[tuple(tail)], src[tuple(wrap)], out=a[tuple(tail)])
+        del src
+    return a
 
 
 def near_tables(g: np.ndarray, geo: Geometry) -> tuple[np.ndarray, np.ndarray]:

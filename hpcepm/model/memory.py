@@ -107,11 +107,12 @@ STEP_FRACTION = 16
 # 256), and the bytes of one record in the recorder's Python list (a tuple of 5 numbers; measured 173).
 AVALANCHES_PER_SITE_STRAIN = 0.2
 PY_RECORD = 208
-# bound_tables' float64 temporaries (box extrema, midrange, half-range, their rounding) beyond the float32
-# tables it returns, per site (tracemalloc: 66.01-66.09 at 2D L = 256, 1024, 2048 and 3D L = 48, 64); and
+# bound_tables' float64 temporaries (the two box extrema, one phase's midrange and half-range at a time)
+# beyond the float32 tables it returns, per site (tracemalloc: 19.0 at 2D L = 256, 16.3 at 1024, 17.4 at
+# 3D L = 64; 66 before the tables were built one source phase at a time); and
 # near_tables' (a float64 value per (source phase, neighbour block, segment, site): b^D 27 b^D of them,
 # whatever L), in units of that array: 2.2 in 2D (29.5 MiB), 2.7 in 3D (2.25 MiB), measured alike.
-LAZY_TABLE_TEMP = 67
+LAZY_TABLE_TEMP = 20
 NEAR_TABLE_TEMP = 3
 SMALL_BYTES = 1 << 20  # held beside the arrays (measured 31 KiB at 2D L = 256, 260 KiB at L = 512)
 STATE_SMALL = 16 << 10  # the state's parameters (JSON), scalars and generator states
