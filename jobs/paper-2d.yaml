@@ -18,15 +18,15 @@
 # 1000 / 320 / 100 / 40 / 40.
 # Predicted cost (`hpcepm-campaign jobs/paper-2d.yaml --plan --slurm ntasks=129,cpus-per-task=1,
 # time=24:00:00`, packaged calibration; 2-sigma ranges, which a pilot's `--calibrate` narrows; the lazy
-# engine path of L >= 1024 priced by the calibration's provisional lazy / eager ratios of stopped samples,
-# one sample each: docs/PLANNING.md, "Engine path"):
-#   L = 256: 0.80 s per sample, 6.7 core-hours   L = 512: 12 s, 32       L = 1024: 103 s, 215
-#   L = 2048: 20 min, 1.5e3 (3.6e2 .. 1.2e4)     L = 4096: 12.3 h, 2.9e4 (5.4e3 .. 3.0e5)
-#   total 3.0e4 core-hours (5.9e3 .. 3.1e5); one 128-core node: 9.9 d of computing, 9 requeues;
-#   3.3 GiB per worker (426 GiB per node: the lazy path; eager 1.8 GiB), result file 180 MiB, 66 GiB of
-#   checkpoints.
-#   L = 4096: 96 min per core sample, 4.5 d per high-wing one (2.6e4 of the total: full runs are priced
-#   eager until a gamma_max ratio is measured). Before the lazy path: 5.6e4 (6.3e3 .. 1.9e6), 18 d.
+# engine path of L >= 1024 priced by the calibration's measured lazy / eager ratios: docs/PLANNING.md,
+# "Engine path"):
+#   L = 256: 0.80 s per sample, 6.7 core-hours   L = 512: 12 s, 32       L = 1024: 51 s, 106
+#   L = 2048: 10.5 min, 7.8e2 (1.5e2 .. 8.4e3)   L = 4096: 5.6 h, 1.3e4 (2.2e3 .. 2.2e5)
+#   total 1.4e4 core-hours (2.4e3 .. 2.3e5); one 128-core node: 4.6 d of computing, 4 requeues;
+#   2.6 GiB per worker (the lazy path; eager 1.8 GiB), result file 180 MiB, 66 GiB of checkpoints.
+#   L = 4096: 92 min per core sample, 44 h per high-wing one (1.06e4 of the total: the 2D full runs keep
+#   L = 1024's measured ratio 0.41). Before the lazy path: 5.6e4 (6.3e3 .. 1.9e6), 18 d.
+#   With the paper's lower counts on the high wings (400 / 400 / 200 / 100 at L = 512 .. 4096): 3.2e4.
 #   Before: every sample run to gamma_max, 2.8e5 core-hours (6.0e4 .. 1.4e6), 92 d; with the stop rules
 #   and the paper's 200-100 samples on the high wings, 1.0e5 (L = 4096's high wing alone 6.5e4).
 # Error forecast (`hpcepm-campaign jobs/paper-2d.yaml --plan`: packaged measurements at 2D L = 32 / 64,

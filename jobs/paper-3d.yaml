@@ -20,14 +20,14 @@
 # 800 / 390 / 230 / 120 / 70 / 40.
 # Predicted cost (`hpcepm-campaign jobs/paper-3d.yaml --plan --slurm ntasks=129,cpus-per-task=1,
 # time=24:00:00`, packaged calibration; 2-sigma ranges, which a pilot's `--calibrate` narrows; the lazy
-# engine path (every L here) priced by the calibration's provisional lazy / eager ratios of stopped
-# samples, one sample each: docs/PLANNING.md, "Engine path"; full runs priced eager):
-#   L = 48: 4.1 s per sample, 34 core-hours      L = 64: 15 s, 69        L = 80: 39 s, 176
-#   L = 104: 2.2 min, 488                        L = 128: 8.7 min, 993   L = 164: 81 min, 3.9e3 (6.2e2 .. 2.6e4)
-#   total 5.7e3 core-hours (1.1e3 .. 3.3e4); one 128-core node: 44 h of computing, 1 requeue (before the
+# engine path (every L here) priced by the calibration's measured lazy / eager ratios: docs/PLANNING.md,
+# "Engine path"):
+#   L = 48: 1.8 s per sample, 15 core-hours      L = 64: 6.0 s, 28       L = 80: 18 s, 80
+#   L = 104: 72 s, 272                           L = 128: 4.8 min, 546   L = 164: 41 min, 2.0e3 (2.8e2 .. 1.4e4)
+#   total 2.9e3 core-hours (5.1e2 .. 1.8e4); one 128-core node: 23 h of computing, no requeue (before the
 #   lazy path: 1.25e4 (2.3e3 .. 7.1e4), 4 d, 4 requeues);
-#   1.2 GiB per worker (157 GiB per node: the lazy path; eager 0.7 GiB), result file 296 MiB, 24 GiB of
-#   checkpoints.
+#   1.0 GiB per worker (the lazy path; eager 0.7 GiB), result file 296 MiB, 24 GiB of checkpoints.
+#   With the paper's lower counts on the high wings (800 / 800 / 400 / 200 / 100 at L = 64 .. 164): 4.1e3.
 #   Before: every sample run to gamma_max, 6.2e4 core-hours (1.3e4 .. 3.3e5), 20 d; with the stop rules
 #   and the paper's counts on the high wings, 1.8e4.
 # Error forecast (`hpcepm-campaign jobs/paper-3d.yaml --plan`: packaged measurements at 3D L = 8 / 16,

@@ -218,12 +218,16 @@ def test_paths_only_refuses_a_missing_calibration_and_stray_flags(tmp_path, caps
     assert "go with --paths-only" in capsys.readouterr().err and not missing.exists()
 
 
-def test_packaged_paths_table_is_provisional_and_lazy_sized():
-    """The packaged table says how it was measured, and holds only sizes where the lazy path runs."""
+def test_packaged_paths_table_says_how_it_was_measured_and_is_lazy_sized():
+    """The packaged table says how it was measured (one machine, both stop rules, the seeds), and holds
+    only sizes where the lazy path runs; every ratio is a gain (< 1) at those sizes."""
     m = CostModel.load(PACKAGED)
     meta = m.meta["paths_measured"]
-    assert "provisional" in meta and meta["samples"] == 1 and "seed 7" in meta["seeds"]
+    assert meta["samples"] >= 1 and "profile_run" in meta["seeds"] and meta["cpu"]
+    assert set(meta["rules"]) | set(meta.get("rules_kept_from_before", [])) == {"dn_final", "gamma_max"}
     for d, rules in m.paths.items():
+        assert set(rules) == {"dn_final", "gamma_max"}
         for rule, row in rules.items():
             assert all(paths.chooses_lazy(int(d), L, "float64") for L in row["L"])
-            assert len(row["L"]) == len(row["factor"]) == len(row["rel_se"]) and rule in ("dn_final",)
+            assert len(row["L"]) == len(row["factor"]) == len(row["rel_se"])
+            assert all(0 < f < 1 for f in row["factor"])

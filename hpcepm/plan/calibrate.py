@@ -254,8 +254,8 @@ def parse_sizes(text: str) -> list[tuple[int, int]]:
 def main(argv: list[str] | None = None) -> int:
     """python -m hpcepm.plan.calibrate [--out PATH] [--samples N]: calibrate_here from the shell (the
     packaged calibration.json was made with --out hpcepm/plan/calibration.json --samples 4, its stopped-run
-    points with --stops-only --samples 8, its precision table with --precision-only --samples 3; its paths
-    table is provisional: one sample each, seed 7, of the lazy path's commit, meta.paths_measured). Bad
+    points with --stops-only --samples 8, its precision table with --precision-only --samples 3, its paths
+    table with --paths-only --samples 1 --rules dn_final and --rules gamma_max, meta.paths_measured). Bad
     input (a flag, --sizes, a calibration that cannot be read): one line on stderr, exit 2, nothing
     written."""
     import argparse
