@@ -562,7 +562,7 @@ class Recording(Simulation):
 
     def attach(self, lazy: Lazy, stream: list | None = None) -> Recording:
         self.fast = False
-        self.lazy = lazy
+        self.bookkeeping = lazy
         self.stream = stream
         lazy.k_star = self.prop.k_star
         lazy.start(self.s, self.th)
@@ -578,7 +578,7 @@ class Recording(Simulation):
                 if self._last_progress:
                     self.progress(self)
                 self._last_progress = time.perf_counter()
-            self.lazy.on_trigger(int(trigger), self.s, self.th)
+            self.bookkeeping.on_trigger(int(trigger), self.s, self.th)
             if self.stream is not None:
                 self.stream.append(("t", int(trigger)))
         super()._avalanche(trigger, k)
@@ -587,7 +587,7 @@ class Recording(Simulation):
         sites = self._sites[:k].copy()
         nu, x = super()._python_step(k, trigger_first)
         d = self._d[:k].copy()
-        self.lazy.on_step(sites, d, self._sites[:nu], self._gload, self.s, self.th)
+        self.bookkeeping.on_step(sites, d, self._sites[:nu], self._gload, self.s, self.th)
         if self.stream is not None:
             self.stream.append(("s", sites, d))
         return nu, x

@@ -28,6 +28,7 @@ from hpcepm.job.jobfile import (
 )
 from hpcepm.job.tasks import shard
 from hpcepm.model import variants
+from hpcepm.model.memory import LAZY_TABLE_TEMP, NEAR_TABLE_TEMP
 from hpcepm.model.sample import DEFAULT_GAMMA_MAX, SampleParams
 
 JOBS = Path(__file__).resolve().parent.parent / "jobs"
@@ -210,7 +211,7 @@ def test_model_hash_formula(tmp_path: Path) -> None:
 def test_memory_per_worker_formula() -> None:
     """model/memory.py's held arrays (2D L = 1024, float64, plain kernel rows) plus the largest transient,
     here the resume (the loaded state and one read buffer of its largest array; on the lazy path, the
-    default there, the loaded state and the bound tables' temporaries, 67 N)."""
+    default there, the loaded state and the larger of the bound tables' and the near tables' temporaries)."""
     p = SampleParams(dim=2, L=1024, R=0.5)
     N, n_half, k2, K1 = 1024**2, 1024 * 513, 2 * 1024**2 // 16, 201
     small = 16 * K1 + 8 * 2 * 1024
@@ -222,7 +223,8 @@ def test_memory_per_worker_formula() -> None:
     NB, NS, P = N // 256, N // 16, N // 512
     held_lazy = 8 * N + 40 * 2 * (P + N // 16) + 8 * N + 8 * 256 * 27 * 16 + 64 * NB + 88 * NS + 8 * 16
     state_lazy = 8 * N + 40 * NB + 64 * NS + 16 * P
-    assert memory_per_worker(p) == held + held_lazy + state + state_lazy + 67 * N
+    tables = max(LAZY_TABLE_TEMP * N, NEAR_TABLE_TEMP * 8 * 256 * 27 * 256)  # near_tables' at this L
+    assert memory_per_worker(p) == held + held_lazy + state + state_lazy + tables
     eager = SampleParams(dim=2, L=1008, R=0.5)  # below paths.LAZY_MIN_L: the eager path
     N, n_half, k2 = 1008**2, 1008 * 505, 2 * 1008**2 // 16
     small = 16 * K1 + 8 * 2 * 1008

@@ -691,8 +691,8 @@ def test_precision_factor_prices_float32(tmp_path):
     f32 = model.predict(2, 128, 0.3, 2.0, precision="float32")
     assert math.isclose(f32.seconds / f64.seconds, 0.75, rel_tol=1e-12)  # halfway in ln N
     assert math.isclose(f32.rel_sigma**2 - f64.rel_sigma**2, 0.035**2, rel_tol=1e-9)  # interpolated too
-    assert math.isclose(model.predict(2, 1024, 0.3, 2.0, precision="float32").seconds
-                        / model.predict(2, 1024, 0.3, 2.0).seconds, 0.6, rel_tol=1e-12)
+    assert math.isclose(model.predict(2, 512, 0.3, 2.0, precision="float32").seconds
+                        / model.predict(2, 512, 0.3, 2.0).seconds, 0.6, rel_tol=1e-12)  # eager at both
     f32_3d = model.predict(3, 16, 0.3, 2.0, precision="float32")
     assert f32_3d.seconds == model.predict(3, 16, 0.3, 2.0).seconds
     assert any("no float32 timing" in n for n in f32_3d.notes)

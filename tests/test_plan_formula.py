@@ -11,6 +11,7 @@ import numpy as np
 from synthetic import Scaling
 from test_refine import _setup
 
+from hpcepm.model import paths
 from hpcepm.plan.calibrate import PACKAGED, load_model
 from hpcepm.plan.costmodel import CostModel
 from hpcepm.plan.counts import COUNTS, CountFit
@@ -105,8 +106,21 @@ def test_packaged_calibration_prediction_recomputed_by_hand():
         t = mf["lam"] * s * (u["trigger"] * c["triggers"] + u["sparse1"] * c["sparse_steps"]
                              + u["site"] * max(c["sparse_events"] - c["sparse_steps"], 0.0)
                              + u["fft"] * c["fft_steps"]) + mf["tau_T"] * c["triggers"]
+        if paths.chooses_lazy(dim, L, "float64"):  # the lazy / eager ratio: ln r linear in ln N
+            row = d["paths"][str(dim)]["gamma_max"]
+            t *= _hand_ratio(N, [v**dim for v in row["L"]], row["factor"])
         pr = m.predict(dim, L, x, 2.0, busy=busy)
         assert math.isclose(pr.seconds, t, rel_tol=1e-9), (dim, L, x, pr.seconds, t)
+
+
+def _hand_ratio(N: float, Ns: list[float], r: list[float]) -> float:
+    """r at N: one measured size, its value; below the first, the first's; else ln r linear in ln N on
+    the segment of N, the last segment's line beyond the largest."""
+    if len(Ns) == 1 or N <= Ns[0]:
+        return r[0]
+    i = next((k for k in range(len(Ns) - 1) if N <= Ns[k + 1]), len(Ns) - 2)
+    s = math.log(r[i + 1] / r[i]) / math.log(Ns[i + 1] / Ns[i])
+    return r[i] * (N / Ns[i]) ** s
 
 
 def test_bracketed_window_keeps_its_rc_error_margin(tmp_path):

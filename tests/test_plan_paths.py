@@ -227,7 +227,7 @@ def test_packaged_paths_table_says_how_it_was_measured_and_is_lazy_sized():
     assert set(meta["rules"]) | set(meta.get("rules_kept_from_before", [])) == {"dn_final", "gamma_max"}
     for d, rules in m.paths.items():
         assert set(rules) == {"dn_final", "gamma_max"}
-        for rule, row in rules.items():
+        for row in rules.values():
             assert all(paths.chooses_lazy(int(d), L, "float64") for L in row["L"])
             assert len(row["L"]) == len(row["factor"]) == len(row["rel_se"])
             assert all(0 < f < 1 for f in row["factor"])

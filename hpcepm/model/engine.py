@@ -89,7 +89,7 @@ def choose_path(params: SampleParams, path: str | None = None) -> str:
         return default_path(params.dim, params.L, params.precision)
     if path not in PATHS:
         raise ValueError(f"path must be {EAGER!r} or {LAZY!r}, got {path!r}")
-    if path == LAZY and params.precision != "float64":  # the block side is LazyField's to check
+    if path == LAZY and not precisions.get(params.precision).exact:  # the block side is LazyField's
         raise ValueError(f"path 'lazy': {lazy_refusal(params.dim, params.L, params.precision)}")
     return path
 
@@ -517,7 +517,7 @@ def warm_up() -> None:
                                  gamma_max=0.5, dgamma=0.5, precision=precision)
                 for switch in (0, p.N):
                     Simulation(p, 0, switch=switch).advance()
-                if precision == "float64":
+                if precisions.get(precision).exact:  # the lazy path is float64 only
                     p6 = SampleParams(dim=dim, L=6, R=0.3, variant=v.name, M=0.9 if v.uses_M else None,
                                       gamma_max=0.5, dgamma=0.5)
                     Simulation(p6, 0, path="lazy", lazy_options={"block": 2}).advance()

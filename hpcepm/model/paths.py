@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from . import precisions
+
 EAGER, LAZY = "eager", "lazy"
 PATHS = (EAGER, LAZY)
 # From these sizes on the lazy path is the default (the measured switch: benchmarks/lazy_engine.py).
@@ -34,7 +36,7 @@ REVISION = 1  # of the path's decisions and bits
 def lazy_refusal(dim: int, L: int, precision: str, block: int | None = None) -> str:
     """Why the lazy path cannot run an L^dim lattice in `precision` with blocks of side `block` (default
     BLOCK_SIDE) ('' when it can)."""
-    if precision != "float64":
+    if not precisions.get(precision).exact:
         return "the lazy path is float64 only (its float32 slack after 1000 pending events would be ~3e-3)"
     B = BLOCK_SIDE[dim] if block is None else block
     if L % B or L < 3 * B:

@@ -206,7 +206,8 @@ class CostModel:
         notes = []
         if L > tab["L"][-1]:
             notes.append(f"D={dim} L > {tab['L'][-1]}, stop {stop}: beyond the measured lazy / eager path "
-                         "ratios, the power law in N of the last two measured L extrapolated")
+                         + ("ratios, the power law in N of the last two measured L extrapolated"
+                            if len(tab["L"]) > 1 else f"ratio, the one of L = {tab['L'][0]} kept"))
         r, se = path_ratio(L**dim, [x**dim for x in tab["L"]], tab["factor"], tab["rel_se"])
         return r, se, notes
 
