@@ -189,6 +189,7 @@ def test_paths_only_rules_keeps_the_other_rules_rows(tmp_path):
     assert after["paths"]["3"]["gamma_max"]["L"] == [16]
     meta = after["meta"]["paths_measured"]
     assert meta["rules"] == ["gamma_max"] and meta["rules_kept_from_before"] == ["dn_final"]
+    assert meta["earlier"]["dn_final"]["sizes"]  # how the kept rows were measured stays in the file
     assert main(["--paths-only", "--rules", "full", "--out", str(out)]) == 2
 
 

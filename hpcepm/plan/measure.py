@@ -485,8 +485,13 @@ def remeasure_paths(path: str | Path, samples: int = 2, sizes: Sequence[tuple[in
         "R": "the paper's R_c(N), to 0.01", "sizes": [f"{d}:{L}" for d, L in sizes],
         **({"lazy_options": dict(lazy_options)} if lazy_options else {})}
     kept = sorted({r for by_rule in table.values() for r in by_rule} - set(rules))
+    before = dict(meta.get("paths_measured") or {})
+    earlier = dict(before.pop("earlier", {}))  # how the kept rules' rows were measured
+    for r in before.get("rules", []):
+        earlier[r] = {k: v for k, v in before.items() if k != "rules_kept_from_before"}
+    earlier = {r: v for r, v in earlier.items() if r in kept}
     meta["paths_measured"] = measured | {"rules": sorted(rules)} | (
-        {"rules_kept_from_before": kept} if kept else {})
+        {"rules_kept_from_before": kept} if kept else {}) | ({"earlier": earlier} if earlier else {})
     # no refit: the ratio enters no fit of the saved calibration (its points are eager engine runs), so
     # every other value stays as it was, to the bit
     old.paths, old.meta = table, meta
