@@ -47,10 +47,38 @@ from typing import NamedTuple
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from .paths import BLOCK_SIDE, lazy_refusal  # noqa: F401  (re-exported for the engine)
 
 _U4 = 4.0 * 2.0 ** -53
+# A sync reads one kernel row segment per pending event, at a place that follows the event, not memory
+# order: it is latency bound. The read of event e + PREFETCH is started while event e is added
+# (microbenchmark at 2D L = 2048, 16-site segments, events far apart: 58 ns per event without, 17 with 16).
+PREFETCH = 16
+
+
+@intrinsic
+def _prefetch(typingctx, arr, idx):
+    """Numba: LLVM's prefetch of arr[idx] for reading (a hint: it changes no value)."""
+    sig = types.void(arr, types.intp)
+
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+        builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 3),
+                          ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
 
 
 class Geometry(NamedTuple):
@@ -292,6 +320,20 @@ def _add_events(s, g, geo, r, ev_c, ev_d, e_lo, e_hi):
     base = r * b2
     o2 = q2 * b2
     for e in range(e_lo, e_hi):
+        f = e + PREFETCH
+        if f < e_hi:
+            p0 = i0 - ev_c[0, f]
+            if p0 < 0:
+                p0 += n0
+            p1 = i1 - ev_c[1, f]
+            if p1 < 0:
+                p1 += n1
+            pc = o2 - ev_c[2, f]
+            if pc < 0:
+                pc += n2
+            pr = (p0 * n1 + p1) * n2
+            _prefetch(g, pr + pc)
+            _prefetch(g, pr + min(pc + b2 - 1, n2 - 1))
         dv = ev_d[e]
         x0 = ev_c[0, e]
         x1 = ev_c[1, e]
