@@ -226,19 +226,18 @@ class Simulation:
         if self._random_th:
             self._renew_thresholds(k)
         self._distinct += self.rec.yields(sites, k)
-        if self._lazy is not None:  # counted as the eager path would (same counters on both paths)
-            if k > self.prop.k_star:
-                self.rec.counters["fft_steps"] += 1
-            else:
-                self._count_sparse(1, k)
-            return self._lazy.step(sites, d, k, th, gamma, sites), x
-        if k > self.prop.k_star:
+        fft = k > self.prop.k_star  # the lazy path counts its steps as the eager one would
+        if fft:
             self.rec.counters["fft_steps"] += 1
+        else:
+            self._count_sparse(1, k)
+        if self._lazy is not None:
+            return self._lazy.step(sites, d, k, th, gamma, sites), x
+        if fft:
             t0 = time.perf_counter()
             nu = self.prop.apply_fft(s, sites, d, k, th, gamma, sites)
             self.fft_s += time.perf_counter() - t0
             return nu, x
-        self._count_sparse(1, k)
         return self.prop.apply_sparse(s, sites, d, k, th, gamma, sites), x
 
     def _count_sparse(self, steps: int, events: int) -> None:

@@ -52,8 +52,6 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from .paths import BLOCK_SIDE, lazy_refusal  # noqa: F401  (re-exported for the engine)
-
 _U4 = 4.0 * 2.0 ** -53
 # A sync reads one kernel row segment per pending event, at a place that follows the event, not memory
 # order: it is latency bound. The read of event e + PREFETCH is started while event e is added
