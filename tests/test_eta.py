@@ -140,9 +140,9 @@ def serial_run(tmp_path_factory) -> tuple[Path, str]:
 
 
 def test_campaign_hands_out_largest_predicted_first(serial_run):
-    """One process, --debug: the tasks run in the planner's order, the full curves of L = 48 first and the
-    full curves of L = 16 before the stopped samples of L = 48 at low R (which Task.cost, N^2 gamma_max,
-    cannot tell apart from L = 48's curves); the last progress line reads ETA 0:00."""
+    """One process, --debug: the tasks run in the planner's order, the full curves of L = 48 first, before
+    L = 48's stopped samples (which Task.cost, N^2 gamma_max, cannot tell apart from the curves: the job
+    lists them first, so Task.cost's order starts with them); the last progress line reads ETA 0:00."""
     d, log = serial_run
     tasks = load_job(d / "job.yaml").tasks()
     pred = predicted_seconds(tasks)
@@ -151,7 +151,6 @@ def test_campaign_hands_out_largest_predicted_first(serial_run):
     assert order == [tasks[i].key_str for i in todo_order(tasks, [False] * len(tasks), pred)], log
     stop = {t.key_str: (t.params.L, t.params.stop) for t in tasks}
     assert [stop[k] for k in order[:4]] == [(48, stops.FULL_RUN)] * 4, order
-    assert order.index("D2_L16_R0.6_s0") < order.index("D2_L48_R0.1_s0"), order
     assert order != [tasks[i].key_str for i in todo_order(tasks, [False] * len(tasks))]
     assert re.findall(r"progress: (\d+)/20 done.*ETA (\S+)", log)[-1] == ("20", "0:00"), log
 

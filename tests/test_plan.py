@@ -624,6 +624,16 @@ def test_calibrate_here_small(tmp_path):
         log=None,
     )
     m = CostModel.load(path)
+    # the packaged count points are adopted (their counts are any machine's), and said so
+    from hpcepm.plan.machinefit import COUNTS_ONLY
+    from hpcepm.plan.measure import packaged_count_points
+
+    adopted = [p.to_json() for p in m.points if p.source == COUNTS_ONLY]
+    assert adopted and adopted == [p.to_json() for p in packaged_count_points()]
+    assert "adopted_from" in m.meta["counts_measured"]
+    # the checks below are of this run's own tiny shapes: without the adopted 2D L >= 512
+    m = build([p for p in m.points if p.source != COUNTS_ONLY], m.units, m.slowdown, m.meta,
+              precision=m.precision)
     tab = m.precision["float32"]["2"]  # the float32 speed ratio is measured and saved
     assert tab["L"] == [32, 64] and all(0.2 < f < 3 for f in tab["factor"]) and len(tab["rel_se"]) == 2
     assert m.meta["baseline_rss"] > 50 * 2**20 and m.slowdown["procs"] >= 1
@@ -658,7 +668,7 @@ def test_pilot_jobs_feed_the_paper_jobs(dim):
     assert shared and all(t.key_str in paper_keys for t in shared)
     m = CostModel.load(PACKAGED)
     top = max(t.params.L for t in pilot.tasks())
-    assert 60 < m.predict(dim, top, 0.3, 2.0).seconds < 3600  # the largest pilot samples take minutes
+    assert 30 < m.predict(dim, top, 0.3, 2.0).seconds < 3600  # the largest pilot samples take a minute or more
 
 
 @pytest.mark.parametrize("dim,L", [(2, 32), (3, 8)])

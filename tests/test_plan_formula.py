@@ -81,7 +81,9 @@ def _loglog(x, xs, ys):
 
 
 def _hand_count(f: dict, N: float, x: float) -> float:
-    """ln C = sum coef * (1, lnN - lnN_mean, r, r^2, r (lnN - lnN_mean)), r = clamp(x) - 0.4."""
+    """ln C = sum coef * (1, lnN - lnN_mean, r, r^2, r (lnN - lnN_mean)), r = clamp(x) - 0.4, with the
+    coefficients of the window (piece) whose lnN_mean is nearest to ln N, the first of two equally near."""
+    f = min(f.get("pieces", [f]), key=lambda p: abs(p["lnN_mean"] - math.log(N)))
     xc = min(max(x, f["x_range"][0]), f["x_range"][1])
     r, ln = xc - 0.4, math.log(N) - f["lnN_mean"]
     col = {"1": 1.0, "lnN": ln, "r": r, "r2": r * r, "r_lnN": r * ln}

@@ -172,8 +172,11 @@ def test_paths_only_writes_only_that_table(tmp_path):
     assert set(tab) == {"2", "3"} and all(set(tab[d]) == {"dn_final", "gamma_max"} for d in tab)
     for d, L in (("2", 48), ("3", 16)):
         for rule in ("dn_final", "gamma_max"):
-            row = tab[d][rule]
-            assert row["L"] == [L] and row["rel_se"] == [PATH_SE_ONE] and 0.05 < row["factor"][0] < 50
+            row, was = tab[d][rule], before["paths"][d][rule]
+            assert row["L"] == sorted({L, *was["L"]})  # merged into the packaged entries
+            i = row["L"].index(L)
+            assert row["rel_se"][i] == PATH_SE_ONE and 0.05 < row["factor"][i] < 50
+            assert [f for k, f in zip(row["L"], row["factor"], strict=True) if k != L] == was["factor"]
 
 
 def test_paths_only_rules_keeps_the_other_rules_rows(tmp_path):
@@ -186,11 +189,37 @@ def test_paths_only_rules_keeps_the_other_rules_rows(tmp_path):
     after = json.loads(out.read_text())
     for d in before:
         assert after["paths"][d]["dn_final"] == before[d]["dn_final"]
-    assert after["paths"]["3"]["gamma_max"]["L"] == [16]
+    assert after["paths"]["3"]["gamma_max"]["L"] == sorted({16, *before["3"]["gamma_max"]["L"]})
     meta = after["meta"]["paths_measured"]
-    assert meta["rules"] == ["gamma_max"] and meta["rules_kept_from_before"] == ["dn_final"]
-    assert meta["earlier"]["dn_final"]["sizes"]  # how the kept rows were measured stays in the file
+    assert meta["rules"] == ["gamma_max"] and meta["sizes"] == ["3:16"]
+    # how the kept rows were measured stays in the file
+    assert any("dn_final" in m["rules"] and m["sizes"] for m in meta["earlier"])
     assert main(["--paths-only", "--rules", "full", "--out", str(out)]) == 2
+
+
+def test_paths_only_merges_per_size(tmp_path):
+    """A size measured alone replaces its own entry and keeps the others of its rule: 3:16, then 3:24 and
+    3:16 again, then 2:48; every earlier measurement that still holds an entry stays in meta."""
+    out = tmp_path / "cal.json"
+    out.write_text(PACKAGED.read_text())
+    packaged = json.loads(out.read_text())["paths"]
+    run = ["--paths-only", "--samples", "1", "--rules", "gamma_max", "--out", str(out), "--sizes"]
+    assert main([*run, "3:16"]) == 0
+    first = json.loads(out.read_text())["paths"]["3"]["gamma_max"]
+    i16 = first["L"].index(16)
+    assert main([*run, "3:24"]) == 0
+    second = json.loads(out.read_text())
+    row = second["paths"]["3"]["gamma_max"]
+    assert row["L"] == sorted({16, 24, *packaged["3"]["gamma_max"]["L"]})
+    assert row["factor"][row["L"].index(16)] == first["factor"][i16]  # kept, to the bit
+    assert [m["sizes"] for m in second["meta"]["paths_measured"]["earlier"]][0] == ["3:16"]
+    assert main([*run, "2:48"]) == 0
+    third = json.loads(out.read_text())
+    assert third["paths"]["3"]["gamma_max"] == row
+    assert third["paths"]["2"]["dn_final"] == packaged["2"]["dn_final"]
+    assert 48 in third["paths"]["2"]["gamma_max"]["L"]
+    sizes = [m["sizes"] for m in third["meta"]["paths_measured"]["earlier"]]
+    assert ["3:24"] in sizes and ["3:16"] in sizes  # both still hold an entry
 
 
 @pytest.mark.parametrize("argv,msg", [
@@ -225,7 +254,8 @@ def test_packaged_paths_table_says_how_it_was_measured_and_is_lazy_sized():
     m = CostModel.load(PACKAGED)
     meta = m.meta["paths_measured"]
     assert meta["samples"] >= 1 and "profile_run" in meta["seeds"] and meta["cpu"]
-    assert set(meta["rules"]) | set(meta.get("rules_kept_from_before", [])) == {"dn_final", "gamma_max"}
+    measured = [meta, *meta.get("earlier", [])]
+    assert {r for m in measured for r in m["rules"]} == {"dn_final", "gamma_max"}
     for d, rules in m.paths.items():
         assert set(rules) == {"dn_final", "gamma_max"}
         for row in rules.values():

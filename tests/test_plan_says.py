@@ -129,18 +129,23 @@ def test_wall_time_twice_the_cpu_time_is_flagged(says, tmp_path, capsys):
 
 
 def test_the_header_names_the_calibrations_machines():
-    """The cost-model line names the machine of each part of the packaged calibration: the unit times' and
-    machine terms' host, CPU and date, and those of the stop-rule factors and precision ratios measured in
-    other sessions (calibration.json's meta)."""
+    """The cost-model line names the machine of each part of a calibration: the unit times' and machine
+    terms' host, CPU and date, and those of the parts measured in other sessions (stop-rule factors,
+    precision ratios, path ratios, count points: calibration.json's meta). The packaged calibration is one
+    machine's: every such part says "the same machine"."""
     meta = json.loads(PACKAGED.read_text())["meta"]
     said = machines_of(meta)
     assert said.startswith(f"unit times, counts and machine terms on {meta['host']}, {meta['cpu']}, "
                            f"{meta['cores']} cores, {meta['date'][:10]}")
-    for key, what in (("stops_measured", "stop-rule factors"), ("precision_measured", "precision ratios")):
-        m = meta[key]
-        assert f"{what} on {m['host']}, {m['cpu']}, {m['cores']} cores, {m['date'][:10]}" in said
-    same = dict(meta, stops_measured=dict(meta["stops_measured"], cpu=meta["cpu"]))
-    day = meta["stops_measured"]["date"][:10]
-    assert f"stop-rule factors on the same machine, {day}" in machines_of(same)
+    parts = {"stops_measured": "stop-rule factors", "precision_measured": "precision ratios",
+             "paths_measured": "lazy / eager path ratios",
+             "counts_measured": "counts of large lattices (any machine's)"}
+    assert {"paths_measured", "counts_measured"} <= set(meta)
+    for key, what in parts.items():
+        if key in meta:
+            assert f"{what} on the same machine, {meta[key]['date'][:10]}" in said, (key, said)
+    other = {"host": "h2", "cpu": "Other CPU", "cores": 4, "date": "2026-01-01T00:00:00Z"}
+    for key, what in parts.items():
+        assert f"{what} on h2, Other CPU, 4 cores, 2026-01-01" in machines_of(dict(meta, **{key: other}))
     if base_model()[1].startswith("packaged"):
         assert said in load_model([])[1]

@@ -51,7 +51,8 @@ def machines_of(meta: dict) -> str:
 
     out = f"unit times, counts and machine terms on {one(meta)}"
     for key, what in (("stops_measured", "stop-rule factors"), ("precision_measured", "precision ratios"),
-                      ("paths_measured", "lazy / eager path ratios")):
+                      ("paths_measured", "lazy / eager path ratios"),
+                      ("counts_measured", "counts of large lattices (any machine's)")):
         m = meta.get(key)
         if isinstance(m, dict):
             same = all(m.get(k) == meta.get(k) for k in ("host", "cpu", "cores"))
@@ -254,8 +255,8 @@ def parse_sizes(text: str) -> list[tuple[int, int]]:
 def main(argv: list[str] | None = None) -> int:
     """python -m hpcepm.plan.calibrate [--out PATH] [--samples N]: calibrate_here from the shell (the
     packaged calibration.json was made with --out hpcepm/plan/calibration.json --samples 4, its stopped-run
-    points with --stops-only --samples 8, its precision table with --precision-only --samples 3, its paths
-    table with --paths-only --samples 1 --rules dn_final and --rules gamma_max, meta.paths_measured). Bad
+    points with --stops-only --samples 8, its count points with --counts-only --samples 2, its paths table
+    with --paths-only, meta.counts_measured and meta.paths_measured say how). Bad
     input (a flag, --sizes, a calibration that cannot be read): one line on stderr, exit 2, nothing
     written."""
     import argparse
@@ -286,17 +287,27 @@ def main(argv: list[str] | None = None) -> int:
         help="measure the lazy / eager engine path time ratios again (both stop rules), keeping the rest of "
         "--out",
     )
+    ap.add_argument(
+        "--counts-only",
+        action="store_true",
+        help="run the count points of large lattices again (their counts only, on the default engine path) "
+        "and refit, keeping the rest of --out",
+    )
     ap.add_argument("--sizes", default=None, metavar="D:L,...",
-                    help="--paths-only: the lattices (default 2:1024,2:2048,3:48,3:64,3:96)")
+                    help="--paths-only: the lattices (default 2:1024,2:2048,3:48,3:64,3:96); --counts-only: "
+                    "some of 2:512,2:1024,2:2048,3:48,3:64,3:96 (default all)")
     ap.add_argument("--block", type=int, default=None,
                     help="--paths-only: the lazy path's block side (default: the engine's, paths.BLOCK_SIDE)")
     ap.add_argument("--rules", default=None, metavar="RULE,...",
                     help="--paths-only: the stop rules to measure (default both); the others' rows are kept")
     a = ap.parse_args(argv)
     from .measure import (
+        COUNT_RUNS,
         PATH_RULES,
         PATH_SIZES,
         calibrate_here,
+        parse_count_sizes,
+        remeasure_counts,
         remeasure_paths,
         remeasure_precision,
         remeasure_stops,
@@ -304,8 +315,16 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     try:
-        if (a.sizes is not None or a.block is not None or a.rules is not None) and not a.paths_only:
-            raise CalibrationError("--sizes, --block and --rules go with --paths-only")
+        if (a.block is not None or a.rules is not None or a.sizes is not None) and not (
+                a.paths_only or (a.counts_only and a.block is None and a.rules is None)):
+            raise CalibrationError("--sizes, --block and --rules go with --paths-only (--sizes also with "
+                                   "--counts-only)")
+        if a.counts_only:
+            if a.samples < 1:
+                raise CalibrationError(f"--samples {a.samples}: at least one sample")
+            runs = parse_count_sizes(a.sizes) if a.sizes is not None else COUNT_RUNS
+            remeasure_counts(a.out or user_calibration_path(), samples=a.samples, runs=runs)
+            return 0
         if a.paths_only:
             if a.samples < 1:
                 raise CalibrationError(f"--samples {a.samples}: at least one sample")

@@ -22,9 +22,13 @@ Result files given with --calibrate rescale t (lam and tau_T by one factor per D
 task times of their two largest L): their machine may be another one than the units'.
 
 Counts: ln C_c = b0 + b1 ln N + b2 r + b3 r^2 + b4 r ln N, r = x - 0.4 (x = R, or M for random_thresholds),
-fitted by weighted least squares (weights: samples per point) to the per-point mean counts of the three
-largest L at each (variant, D, gamma_max); terms are dropped when there are fewer than 3 distinct R (r^2,
-r ln N) or L (r ln N). x outside the fitted range is clamped to it. Between calibrated strains the counts
+fitted by weighted least squares (weights: samples per point) to the per-point mean counts of each window
+of three consecutive calibrated L at each (variant, D, gamma_max), a prediction at N by the window whose
+mean ln N is nearest (counts.CountFits; beyond the largest L the last window's); terms are dropped when a
+window has fewer than 3 distinct R (r^2, r ln N) or L (r ln N). x outside the fitted range is clamped to
+it. The count points of large lattices (source machinefit.COUNTS_ONLY, measure.count_points: 2D L = 512
+... 2048, 3D L = 48 ... 96, run on their default engine path) join these fits and no time fit: the
+dynamics, hence the counts, is that of every machine and path. Between calibrated strains the counts
 are interpolated linearly in gamma, beyond the largest they grow at the rate between the last two.
 
 Stop rules (hpcepm.model.stops): the counts of samples stopped by dn_final are fitted apart, with the same
@@ -89,8 +93,9 @@ import numpy as np
 from ..errors import InputError
 from ..model import paths as engine_paths
 from ..model import precisions, stops, variants
-from .counts import COUNTS, CountFit, Point, fit_count
+from .counts import COUNTS, CountFits, Point, fit_count
 from .machinefit import (
+    COUNTS_ONLY,
     ENGINE,
     MIN_FIT_N,
     MIN_FIT_T,
@@ -136,7 +141,7 @@ class CostModel:
     slowdown: dict[str, Any]
     points: list[Point]
     machine: dict[str, MachineFit]  # dim -> fit
-    counts: dict[str, dict[str, dict[str, CountFit]]]  # "variant/dim" -> gamma str -> count -> fit
+    counts: dict[str, dict[str, dict[str, CountFits]]]  # "variant/dim" -> gamma str -> count -> fit
     cv: dict[str, float]
     meta: dict[str, Any]
     # precision -> dim -> {"L": [...], "factor": [t(precision) / t(float64)], "rel_se": [...]}
@@ -213,7 +218,7 @@ class CostModel:
 
     # ---- counts
     def _count_fits(self, variant: str, dim: int, stop: str = stops.FULL_RUN
-                    ) -> tuple[dict[str, dict[str, CountFit]], list[str]]:
+                    ) -> tuple[dict[str, dict[str, CountFits]], list[str]]:
         key = _ckey(variant, dim, stop)
         if key in self.counts:
             return self.counts[key], []
@@ -381,7 +386,7 @@ class CostModel:
             points=[Point.from_json(p) for p in d["points"]],
             machine={k: MachineFit.from_json(v) for k, v in d["machine"].items()},
             counts={
-                k: {g: {c: CountFit.from_json(f) for c, f in cf.items()} for g, cf in v.items()}
+                k: {g: {c: CountFits.from_json(f) for c, f in cf.items()} for g, cf in v.items()}
                 for k, v in d["counts"].items()
             },
             cv={k: float(v) for k, v in d["cv"].items()},
@@ -460,7 +465,7 @@ def build(
         if p.stop == stops.FULL_RUN and p.source.startswith(ENGINE + ":"):
             continue  # a timing reference of stopped runs (their seeds repeat the fit's own samples)
         groups.setdefault((p.variant, p.dim, _gkey(p.gamma), p.stop), []).append(p)
-    fallback: dict[tuple[str, int, str], dict[str, CountFit]] = {}
+    fallback: dict[tuple[str, int, str], dict[str, CountFits]] = {}
     for (variant, dim, g, stop), pts in sorted(
         groups.items(),
         key=lambda kv: (kv[0][3] != stops.FULL_RUN, kv[0][3], kv[0][0], kv[0][1], float(kv[0][2])),
@@ -499,7 +504,8 @@ def build(
         # prior where this calibration has none.
         stop_m: dict[str, MachineFit] = {}
         for rule in sorted({p.stop for p in points if p.stop != stops.FULL_RUN}):
-            se = [p for p in points if p.dim == dim and p.source.startswith(ENGINE) and p.stop == rule]
+            se = [p for p in points if p.dim == dim and p.source.startswith(ENGINE) and p.stop == rule
+                  and p.source != COUNTS_ONLY]
             if not se:
                 continue
             mu, rms = machine_factor(se, lambda p, m=m: m, units_of, model.counts_of)
@@ -537,7 +543,7 @@ def build(
             p.t_sd / p.t
             for p in points
             if p.dim == dim and p.n >= 2 and p.t >= MIN_FIT_T and p.N >= MIN_FIT_N
-            and p.stop == stops.FULL_RUN
+            and p.stop == stops.FULL_RUN and p.source != COUNTS_ONLY
         ]
         model.cv[str(dim)] = float(np.sqrt(np.mean(np.square(rel)))) if rel else 0.2
     return model

@@ -1,14 +1,18 @@
 """Calibration points and the fits of the engine's operation counts across (D, L, R, gamma_max).
 
 A Point holds the per-point means of calibration samples (engine runs or result-file rows). The counts
-fit (docs/PLANNING.md, "Counts"; costmodel.py for how it enters the cost):
+fit (docs/PLANNING.md, "Counts"; costmodel.py for how it enters the cost) is piecewise in N: one fit
 
     ln C_c = b0 + b1 ln N + b2 r + b3 r^2 + b4 r ln N,   r = x - 0.4
 
-weighted least squares (weights: samples per point) on the TOP_L largest L, terms dropped when there are
-fewer than 3 distinct R (r^2, r ln N) or L (r ln N); x clamped to the fitted range. Its extrapolation
-term k_extrap is measured: the same fit without the largest L predicts it (|error| / ln(N_top / N_next),
-at least that prediction's standard error).
+per window of TOP_L consecutive calibrated L (weighted least squares, weights: samples per point; terms
+dropped when a window has fewer than 3 distinct R (r^2, r ln N) or L (r ln N); x clamped to the window's
+range), and a prediction at N uses the window whose mean ln N is nearest to ln N: beyond the largest L
+the last window, extrapolated. One fit over all L would price 2D L = 2048 from L <= 256 where the count
+points of large L exist (measured: the stopped counts near R_c(N), which moves with N, came out 4-5x
+too high at 2D L = 1024 and 2048 from a fit of L = 64 ... 256). The last window's extrapolation term
+k_extrap is measured: the window before it predicts its largest L (|error| / ln(N_top / N_next), at least
+that prediction's standard error).
 """
 
 from __future__ import annotations
@@ -187,8 +191,52 @@ def _fit_count_once(pts: list[Point], count: str) -> CountFit:
     )
 
 
-def fit_count(pts: list[Point], count: str) -> CountFit:
-    """The counts fit of the module docstring on the TOP_L largest L of `pts` (one variant, D, gamma)."""
+@dataclass
+class CountFits:
+    """The piecewise counts fit of the module docstring: one CountFit per window of TOP_L consecutive L."""
+
+    pieces: list[CountFit]
+
+    def piece(self, N: float) -> CountFit:
+        """The window whose mean ln N is nearest to ln N (the first of two equally near)."""
+        ln = math.log(N)
+        return min(self.pieces, key=lambda f: abs(f.lnN_mean - ln))
+
+    def predict(self, N: float, x: float) -> tuple[float, float]:
+        """(mean count, relative standard error) at N sites and control value x."""
+        return self.piece(N).predict(N, x)
+
+    @property
+    def N_top(self) -> float:
+        return max(f.N_top for f in self.pieces)
+
+    @property
+    def k_extrap(self) -> float:
+        """The extrapolation term beyond N_top (the last window's)."""
+        return self.pieces[-1].k_extrap
+
+    def to_json(self) -> dict[str, Any]:
+        return {"pieces": [f.to_json() for f in self.pieces]}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> CountFits:
+        """Also reads a calibration saved before the fits were piecewise (one fit: one piece)."""
+        return cls([CountFit.from_json(f) for f in d["pieces"]] if "pieces" in d else [CountFit.from_json(d)])
+
+
+def fit_count(pts: list[Point], count: str) -> CountFits:
+    """The piecewise counts fit of the module docstring on `pts` (one variant, D, gamma)."""
+    Ls = sorted({p.L for p in pts})
+    windows = [Ls[i : i + TOP_L] for i in range(max(1, len(Ls) - TOP_L + 1))]
+    pieces = [_fit_count_once([p for p in pts if p.L in w], count) for w in windows]
+    for f in pieces[:-1]:
+        f.k_extrap = 0.0  # a window's fit is only extrapolated beyond the largest L: the last one's
+    pieces[-1] = _fit_top(pts, count)
+    return CountFits(pieces)
+
+
+def _fit_top(pts: list[Point], count: str) -> CountFit:
+    """The fit of the TOP_L largest L, with its measured extrapolation term."""
     Ls = sorted({p.L for p in pts})
     top = [p for p in pts if p.L in Ls[-TOP_L:]]
     fit = _fit_count_once(top, count)

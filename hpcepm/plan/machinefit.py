@@ -25,8 +25,11 @@ import numpy as np
 from .counts import Point
 
 # Point.source of engine runs: "engine" (the machine fit's), "engine:<tag>" (timed in another session,
-# e.g. the stopped runs and their full references of --stops-only: they enter the counts, not that fit)
+# e.g. the stopped runs and their full references of --stops-only: they enter the counts, not that fit),
+# COUNTS_ONLY (runs of large lattices on their default engine path, measure.count_points: their counts
+# are those of any machine and path, so they enter the counts fits only, never a time fit)
 ENGINE = "engine"
+COUNTS_ONLY = "engine-counts"
 
 MIN_FIT_N, MIN_FIT_T = 4096, 0.005  # points of the machine fit (timer noise, start-up below)
 

@@ -31,6 +31,7 @@ from ..model.precisions import NAMES as PRECISION_NAMES
 from .calibrate import user_calibration_path
 from .costmodel import PATH_SE_ONE, CalibrationError, CostModel, build
 from .counts import COUNTS, Point
+from .machinefit import COUNTS_ONLY
 
 CALIBRATION_SEED = 20240601
 
@@ -244,6 +245,11 @@ def calibrate_here(
     prec = measure_precision(precision_shapes, samples=max(2, samples), log=log)
     meta["baseline_rss"] = baseline_rss()
     meta["calibration_s"] = round(time.perf_counter() - t0, 1)
+    adopted = packaged_count_points()
+    if adopted:
+        pts += adopted
+        meta["counts_measured"] = dict(CostModel.load(_packaged()).meta.get("counts_measured") or {}) | {
+            "adopted_from": "the packaged calibration (counts are those of any machine)"}
     try:
         meta["loadavg_after"] = open("/proc/loadavg").read().split()[:3]
     except OSError:
@@ -256,13 +262,29 @@ def calibrate_here(
     return model, path
 
 
+def _packaged() -> Path:
+    from .calibrate import PACKAGED
+
+    return PACKAGED
+
+
+def packaged_count_points() -> list[Point]:
+    """The packaged calibration's count points (COUNTS_ONLY, count_points): the dynamics is deterministic
+    and the same on every machine and engine path, so a calibration measured elsewhere adopts them rather
+    than spending the hour they cost; [] where the package has none."""
+    if not _packaged().is_file():
+        return []
+    return [p for p in CostModel.load(_packaged()).points if p.source == COUNTS_ONLY]
+
+
 def remeasure_stops(path: str | Path, samples: int = 8, rules: Sequence[str] = stops.EARLY,
                     log: Callable[[str], None] | None = print) -> CostModel:
     """Run the engine points of the stop rules `rules` again (on the full points' shapes and x values), with
     full runs of the two largest L as their timing reference, and refit, keeping everything else of the
     calibration at `path`. Saved over `path`."""
     old = CostModel.load(path)
-    keep = [p for p in old.points if p.stop == stops.FULL_RUN and not p.source.startswith("engine:")]
+    keep = [p for p in old.points if p.source == COUNTS_ONLY
+            or (p.stop == stops.FULL_RUN and not p.source.startswith("engine:"))]
     eng = [p for p in keep if p.source == "engine"]
     shapes: dict[int, list[int]] = {}
     for p in eng:
@@ -465,10 +487,12 @@ def measure_paths(
 def remeasure_paths(path: str | Path, samples: int = 2, sizes: Sequence[tuple[int, int]] = PATH_SIZES,
                     lazy_options: dict | None = None, log: Callable[[str], None] | None = print,
                     rules: Sequence[str] = PATH_RULES) -> CostModel:
-    """Measure the paths table again (measure_paths) for `rules`, keeping everything else of the
-    calibration at `path` as it is, the other rules' rows of the table included (meta gains
-    paths_measured: this measurement, its rules and the rules kept from before); the sizes are checked
-    and the calibration read before anything runs. Saved over `path`."""
+    """Measure the paths table again (measure_paths) for `rules` at `sizes`, keeping everything else of the
+    calibration at `path` as it is: the measured (D, rule, L) entries replace theirs, every other entry of
+    the table stays (another rule's, or another size's of the same rule), so one expensive size can be
+    added alone. meta.paths_measured: this measurement (its rules and sizes), and under "earlier" those
+    before it that still hold an entry. The sizes are checked and the calibration read before anything
+    runs. Saved over `path`."""
     from ..model.engine import warm_up
 
     old = CostModel.load(path)
@@ -476,24 +500,131 @@ def remeasure_paths(path: str | Path, samples: int = 2, sizes: Sequence[tuple[in
     warm_up()
     meta = dict(old.meta)
     new = measure_paths(sizes, samples, rules=rules, lazy_options=lazy_options, log=log)
-    table = {d: {r: row for r, row in by_rule.items() if r not in rules}
-             for d, by_rule in (old.paths or {}).items()}
+    entries = {(d, r, L): (f, se) for d, by_rule in (old.paths or {}).items() for r, row in by_rule.items()
+               for L, f, se in zip(row["L"], row["factor"], row["rel_se"], strict=True)}
     for d, by_rule in new.items():
-        table.setdefault(d, {}).update(by_rule)
+        for r, row in by_rule.items():
+            for L, f, se in zip(row["L"], row["factor"], row["rel_se"], strict=True):
+                entries[(d, r, L)] = (f, se)
+    table: dict[str, Any] = {}
+    for (d, r, L), (f, se) in sorted(entries.items()):
+        row = table.setdefault(d, {}).setdefault(r, {"L": [], "factor": [], "rel_se": []})
+        row["L"].append(L)
+        row["factor"].append(f)
+        row["rel_se"].append(se)
     measured = machine_meta() | {
         "samples": samples, "seeds": f"profile_run samples 0..{samples - 1}", "gamma": PATH_GAMMA,
-        "R": "the paper's R_c(N), to 0.01", "sizes": [f"{d}:{L}" for d, L in sizes],
+        "R": "the paper's R_c(N), to 0.01", "sizes": [f"{d}:{L}" for d, L in sizes], "rules": sorted(rules),
         **({"lazy_options": dict(lazy_options)} if lazy_options else {})}
-    kept = sorted({r for by_rule in table.values() for r in by_rule} - set(rules))
-    before = dict(meta.get("paths_measured") or {})
-    earlier = dict(before.pop("earlier", {}))  # how the kept rules' rows were measured
-    for r in before.get("rules", []):
-        earlier[r] = {k: v for k, v in before.items() if k != "rules_kept_from_before"}
-    earlier = {r: v for r, v in earlier.items() if r in kept}
-    meta["paths_measured"] = measured | {"rules": sorted(rules)} | (
-        {"rules_kept_from_before": kept} if kept else {}) | ({"earlier": earlier} if earlier else {})
+    meta["paths_measured"] = measured | _earlier_paths(meta.get("paths_measured"), entries, rules, sizes)
     # no refit: the ratio enters no fit of the saved calibration (its points are eager engine runs), so
     # every other value stays as it was, to the bit
     old.paths, old.meta = table, meta
     old.save(path)
     return old
+
+
+def _earlier_paths(before: Any, entries: dict, rules: Sequence[str], sizes: Sequence[tuple[int, int]]
+                   ) -> dict[str, Any]:
+    """{"earlier": [...]}: the measurements before this one (`before`, meta.paths_measured: its own record
+    and its "earlier" ones, a list, or one per rule as written before the table was merged per size) that
+    still hold an entry of the table: one (rule, D:L) of theirs this measurement did not redo."""
+    if not isinstance(before, dict):
+        return {}
+    prev = before.get("earlier") or []
+    prev = list(prev.values()) if isinstance(prev, dict) else list(prev)
+    own = {k: v for k, v in before.items() if k not in ("earlier", "rules_kept_from_before")}
+    redone = {(r, f"{d}:{L}") for r in rules for d, L in sizes}
+    held = {(r, f"{d}:{L}") for (d, r, L) in entries}
+    keep = [m for m in [own, *prev]
+            if {(r, z) for r in m.get("rules", []) for z in m.get("sizes", [])} & held - redone]
+    return {"earlier": keep} if keep else {}
+
+
+# The count points: the counts of the lattices the paper jobs spend their time on, where the fit of small
+# engine runs alone would extrapolate 64-256x in N (its stopped counts near R_c(N), which moves with N, were
+# 4-5x too high at 2D L = 1024 and 2048). (D, L): (stop rules, x values); the full runs stop at the sizes
+# where a run to gamma_max still takes about a minute on the lazy path.
+COUNT_RUNS: dict[tuple[int, int], tuple[tuple[str, ...], tuple[float, ...]]] = {
+    (2, 512): (stops.NAMES, (0.2, 0.3, 0.4, 0.55)),
+    (2, 1024): (stops.NAMES, (0.2, 0.3, 0.4, 0.55)),
+    (2, 2048): (stops.EARLY, (0.2, 0.3, 0.4)),
+    (3, 48): (stops.NAMES, (0.2, 0.3, 0.4, 0.55, 0.7)),
+    (3, 64): (stops.NAMES, (0.2, 0.3, 0.4, 0.55, 0.7)),
+    (3, 96): (stops.EARLY, (0.3, 0.4, 0.55)),
+}
+
+
+def count_points(
+    runs: dict[tuple[int, int], tuple[Sequence[str], Sequence[float]]] = COUNT_RUNS,
+    samples: int = 2,
+    gammas: Sequence[float] = PROFILE_GAMMAS,
+    log: Callable[[str], None] | None = None,
+) -> list[Point]:
+    """Points of source COUNTS_ONLY (machinefit): per (D, L) of `runs`, its stop rules and x values,
+    `samples` seeds stopped by each early rule (one point at max(gammas)) and ceil(samples / 2) run to
+    max(gammas) (one point per strain of `gammas`), on the lattice's default engine path (the lazy one
+    from paths.LAZY_MIN_L: its counters are the eager path's, classified the same way). Their counts join
+    the counts fits (the three largest L of each fit are then these); their times (Point.t, the path's
+    CPU seconds) enter no time fit."""
+    from ..model.engine import warm_up
+
+    warm_up()
+    pts = []
+    for (dim, L), (rules, xs) in sorted(runs.items()):
+        path = engine_paths.default_path(dim, L, BASE_PRECISION)
+        t0 = time.perf_counter()
+        profile_run(dim, L, xs[0], 10**6, (0.02,))  # kernel, FFT plan, lazy tables: untimed
+        for x in xs:
+            for rule in rules:
+                if rule == stops.FULL_RUN:
+                    runs_ = [profile_run(dim, L, x, s, gammas) for s in range(-(-samples // 2))]
+                    for k, g in enumerate(sorted(gammas)):
+                        ts = np.array([r[k]["cpu"] for r in runs_])
+                        pts.append(Point(variants.DEFAULT, dim, L, x, g, 1, len(runs_),
+                                         {c: float(np.mean([r[k][c] for r in runs_])) for c in COUNTS},
+                                         float(ts.mean()), float(ts.std(ddof=1)) if len(runs_) > 1 else 0.0,
+                                         COUNTS_ONLY, rule, path))
+                else:
+                    ends = [profile_run(dim, L, x, s, (max(gammas),), stop=rule)[-1] for s in range(samples)]
+                    ts = np.array([r["cpu"] for r in ends])
+                    pts.append(Point(variants.DEFAULT, dim, L, x, max(gammas), 1, samples,
+                                     {c: float(np.mean([r[c] for r in ends])) for c in COUNTS},
+                                     float(ts.mean()), float(ts.std(ddof=1)) if samples > 1 else 0.0,
+                                     COUNTS_ONLY, rule, path))
+                if log:
+                    log(f"counts D={dim} L={L} x={x:g} stop {rule} ({path} path): "
+                        f"{time.perf_counter() - t0:.0f} s so far")
+    return pts
+
+
+def parse_count_sizes(text: str) -> dict[tuple[int, int], tuple[tuple[str, ...], tuple[float, ...]]]:
+    """--sizes of --counts-only: a subset of COUNT_RUNS' (D, L) (their rules and x values); CalibrationError
+    naming one that is not there."""
+    from .calibrate import parse_sizes
+
+    out = {}
+    for key in parse_sizes(text):
+        if key not in COUNT_RUNS:
+            raise CalibrationError(f"--sizes {key[0]}:{key[1]}: not one of the count sizes "
+                                   + ",".join(f"{d}:{L}" for d, L in COUNT_RUNS))
+        out[key] = COUNT_RUNS[key]
+    return out
+
+
+def remeasure_counts(path: str | Path, samples: int = 2,
+                     runs: dict[tuple[int, int], tuple[Sequence[str], Sequence[float]]] = COUNT_RUNS,
+                     log: Callable[[str], None] | None = print) -> CostModel:
+    """Run the count points (count_points) of `runs` again and refit, keeping every other point of the
+    calibration at `path` (count points of other sizes included). Saved over `path`."""
+    old = CostModel.load(path)
+    new = count_points(runs, samples, log=log)
+    keep = [p for p in old.points if not (p.source == COUNTS_ONLY and (p.dim, p.L) in runs)]
+    meta = dict(old.meta)
+    before = dict(meta.get("counts_measured") or {})
+    sizes = sorted(set(before.get("sizes", [])) - {f"{d}:{L}" for d, L in runs}
+                   | {f"{d}:{L}" for d, L in runs})
+    meta["counts_measured"] = machine_meta() | {"samples": samples, "sizes": sizes}
+    model = build(keep + new, old.units, old.slowdown, meta, precision=old.precision, paths=old.paths)
+    model.save(path)
+    return model
