@@ -668,7 +668,7 @@ def test_pilot_jobs_feed_the_paper_jobs(dim):
     assert shared and all(t.key_str in paper_keys for t in shared)
     m = CostModel.load(PACKAGED)
     top = max(t.params.L for t in pilot.tasks())
-    assert 30 < m.predict(dim, top, 0.3, 2.0).seconds < 3600  # the largest pilot samples take a minute or more
+    assert 30 < m.predict(dim, top, 0.3, 2.0).seconds < 3600  # the largest pilot samples: ~a minute or more
 
 
 @pytest.mark.parametrize("dim,L", [(2, 32), (3, 8)])
