@@ -9,8 +9,10 @@
 #   L = 1024: 3 values around the expected peak, 4 samples (timings, a first look)
 #   2200 + 1100 + 1100 + 330 + 12 = 4742 tasks
 # Predicted cost (`--plan --slurm ntasks=33,cpus-per-task=1,time=12:00:00`, packaged calibration):
-#   2.0 core-hours (1.3 .. 4.3, 2 sigma), 4 min on 32 workers (the L = 1024 samples stop once Delta n_max
-#   is final: ~76 s each); 6.1 core-hours with every sample run to gamma_max
+#   0.81 core-hours (0.52 .. 1.35, 2 sigma), 92 s on 32 workers. Measured (`mpirun -n 2`, one worker, on
+#   the 2-core AMD EPYC machine of the calibration, the other core busy with a calibration run): 0.72
+#   core-hours of CPU in 44 min; per sample L = 256 / 512 / 1024 0.52 / 5.6 / 7.6 s against 0.50 / 6.5 /
+#   14.4 s predicted (the stopped samples near R_c of L = 1024 are priced high: docs/PLANNING.md, "Counts")
 name: paper-2d
 variant: standard
 seed: 2204106832

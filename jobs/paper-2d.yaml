@@ -17,18 +17,20 @@
 # to the nearest 10 and at least 40, gives every L the standard error of L = 256 with 1000:
 # 1000 / 320 / 100 / 40 / 40.
 # Predicted cost (`hpcepm-campaign jobs/paper-2d.yaml --plan --slurm ntasks=129,cpus-per-task=1,
-# time=24:00:00`, packaged calibration; 2-sigma ranges, which a pilot's `--calibrate` narrows; the lazy
-# engine path of L >= 1024 priced by the calibration's measured lazy / eager ratios: docs/PLANNING.md,
-# "Engine path"):
-#   L = 256: 0.80 s per sample, 6.7 core-hours   L = 512: 12 s, 32       L = 1024: 51 s, 106
-#   L = 2048: 10.5 min, 7.8e2 (1.5e2 .. 8.4e3)   L = 4096: 5.6 h, 1.3e4 (2.2e3 .. 2.2e5)
-#   total 1.4e4 core-hours (2.4e3 .. 2.3e5); one 128-core node: 4.6 d of computing, 4 requeues;
-#   2.6 GiB per worker (the lazy path; eager 1.8 GiB), result file 180 MiB, 66 GiB of checkpoints.
-#   L = 4096: 92 min per core sample, 44 h per high-wing one (1.06e4 of the total: the 2D full runs keep
-#   L = 1024's measured ratio 0.41). Before the lazy path: 5.6e4 (6.3e3 .. 1.9e6), 18 d.
-#   With the paper's lower counts on the high wings (400 / 400 / 200 / 100 at L = 512 .. 4096): 3.2e4.
-#   Before: every sample run to gamma_max, 2.8e5 core-hours (6.0e4 .. 1.4e6), 92 d; with the stop rules
-#   and the paper's 200-100 samples on the high wings, 1.0e5 (L = 4096's high wing alone 6.5e4).
+# time=24:00:00`, packaged calibration: one AMD EPYC machine, 2026-12-24; 2-sigma ranges, which a pilot's
+# `--calibrate` narrows; the lazy engine path of L >= 1024 priced by the calibration's measured lazy /
+# eager ratios: docs/PLANNING.md, "Engine path"):
+#   L = 256: 0.43 s per sample, 3.6 core-hours   L = 512: 5.2 s, 14     L = 1024: 19 s, 39
+#   L = 2048: 5.0 min, 3.7e2 (74 .. 1.9e3)       L = 4096: 118 min, 4.6e3 (5.1e2 .. 4.2e4)
+#   total 5.0e3 core-hours (6.1e2 .. 4.4e4); one 128-core node: 39 h of computing, 1 requeue;
+#   2.6 GiB per worker, result file 180 MiB, 66 GiB of checkpoints.
+#   L = 4096: 29.5 min per core sample, 15.8 h per high-wing one (3.8e3 of the total: the 2D full runs
+#   keep L = 1024's measured ratio 0.36). On the eager path (the same calibration without its lazy /
+#   eager ratios): 2.4e4, 7.8 d.
+#   With the paper's lower counts on the high wings (400 / 400 / 200 / 100 at L = 512 .. 4096): 1.16e4
+#   (eager 4.2e4). The calibration before (its unit times from an Intel Xeon, counts extrapolated from
+#   L <= 256) said 1.4e4 (3.2e4 with the paper's counts), 5.6e4 on the eager path; before the stop rules,
+#   every sample run to gamma_max, 2.8e5.
 # Error forecast (`hpcepm-campaign jobs/paper-2d.yaml --plan`: packaged measurements at 2D L = 32 / 64,
 # hpcepm/plan/forecast.json, extrapolated in L by the rules it prints; README, "The error forecast"),
 # L = 256 / 512 / 1024 / 2048 / 4096:

@@ -19,17 +19,17 @@
 # to the nearest 10 and at least 40, gives every L the standard error of L = 48 with 800:
 # 800 / 390 / 230 / 120 / 70 / 40.
 # Predicted cost (`hpcepm-campaign jobs/paper-3d.yaml --plan --slurm ntasks=129,cpus-per-task=1,
-# time=24:00:00`, packaged calibration; 2-sigma ranges, which a pilot's `--calibrate` narrows; the lazy
-# engine path (every L here) priced by the calibration's measured lazy / eager ratios: docs/PLANNING.md,
-# "Engine path"):
-#   L = 48: 1.8 s per sample, 15 core-hours      L = 64: 6.0 s, 28       L = 80: 18 s, 80
-#   L = 104: 72 s, 272                           L = 128: 4.8 min, 546   L = 164: 41 min, 2.0e3 (2.8e2 .. 1.4e4)
-#   total 2.9e3 core-hours (5.1e2 .. 1.8e4); one 128-core node: 23 h of computing, no requeue (before the
-#   lazy path: 1.25e4 (2.3e3 .. 7.1e4), 4 d, 4 requeues);
-#   1.0 GiB per worker (the lazy path; eager 0.7 GiB), result file 296 MiB, 24 GiB of checkpoints.
-#   With the paper's lower counts on the high wings (800 / 800 / 400 / 200 / 100 at L = 64 .. 164): 4.1e3.
-#   Before: every sample run to gamma_max, 6.2e4 core-hours (1.3e4 .. 3.3e5), 20 d; with the stop rules
-#   and the paper's counts on the high wings, 1.8e4.
+# time=24:00:00`, packaged calibration: one AMD EPYC machine, 2026-12-24; 2-sigma ranges, which a pilot's
+# `--calibrate` narrows; the lazy engine path (every L here) priced by the calibration's measured lazy /
+# eager ratios: docs/PLANNING.md, "Engine path"):
+#   L = 48: 1.2 s per sample, 9.7 core-hours     L = 64: 3.9 s, 18      L = 80: 11 s, 48
+#   L = 104: 43 s, 160                           L = 128: 2.9 min, 333  L = 164: 21 min, 1.0e3 (2.4e2 .. 4.6e3)
+#   total 1.6e3 core-hours (4.9e2 .. 5.9e3); one 128-core node: 12 h of computing, no requeue;
+#   1.04 GiB per worker, result file 296 MiB, 24 GiB of checkpoints. On the eager path (the same
+#   calibration without its lazy / eager ratios): 6.0e3, 47 h.
+#   With the paper's lower counts on the high wings (800 / 800 / 400 / 200 / 100 at L = 64 .. 164): 2.4e3
+#   (eager 8.9e3). The calibration before (its unit times from an Intel Xeon) said 2.9e3 (4.1e3 with the
+#   paper's counts), 1.25e4 on the eager path; before the stop rules, every sample run to gamma_max, 6.2e4.
 # Error forecast (`hpcepm-campaign jobs/paper-3d.yaml --plan`: packaged measurements at 3D L = 8 / 16,
 # hpcepm/plan/forecast.json, extrapolated in L by the rules it prints; README, "The error forecast"),
 # L = 48 / 64 / 80 / 104 / 128 / 164:
