@@ -107,6 +107,9 @@ def test_count_points_hold_the_engines_counts():
     (["--sizes", "2-64"], "is not D:L"),
     (["--samples", "0"], "at least one sample"),
     (["--rules", "dn_final"], "go with --paths-only"),
+    (["--x", "0.33"], "none of the x values of the sizes"),
+    (["--sizes", "2:2048", "--x", "0.55"], "none of the x values of the sizes (0.2, 0.26"),
+    (["--x", "0.2,a"], "numbers separated by commas"),
 ])
 def test_counts_only_refuses_bad_input(argv, msg, tmp_path, capsys):
     from hpcepm.plan.calibrate import PACKAGED, main
@@ -116,3 +119,23 @@ def test_counts_only_refuses_bad_input(argv, msg, tmp_path, capsys):
     assert main(["--counts-only", "--out", str(out), *argv]) == 2
     assert msg in capsys.readouterr().err
     assert out.read_text() == PACKAGED.read_text()  # nothing written
+
+
+def test_counts_only_merges_per_point(tmp_path, capsys):
+    """A measured (D, L, x, rule) replaces its own points only: x = 0.3 then 0.4 at a tiny size, both kept,
+    and the packaged count points as they were; --x without --counts-only exits 2."""
+    from hpcepm.plan.calibrate import PACKAGED, main
+    from hpcepm.plan.costmodel import CostModel
+    from hpcepm.plan.measure import remeasure_counts
+
+    out = tmp_path / "cal.json"
+    out.write_text(PACKAGED.read_text())
+    packaged = [p.to_json() for p in CostModel.load(PACKAGED).points if p.source == COUNTS_ONLY]
+    for x in (0.3, 0.4, 0.3):
+        remeasure_counts(out, samples=1, runs={(2, 32): (("dn_final",), (x,))}, log=None)
+    pts = CostModel.load(out).points
+    mine = sorted(p.x for p in pts if p.source == COUNTS_ONLY and p.L == 32)
+    assert mine == [0.3, 0.4]
+    assert [p.to_json() for p in pts if p.source == COUNTS_ONLY and p.L != 32] == packaged
+    assert main(["--precision-only", "--x", "0.3", "--out", str(out)]) == 2
+    assert "--x goes with --counts-only" in capsys.readouterr().err

@@ -296,13 +296,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default=None, metavar="D:L,...",
                     help="--paths-only: the lattices (default 2:1024,2:2048,3:48,3:64,3:96); --counts-only: "
                     "some of 2:512,2:1024,2:2048,3:48,3:64,3:96 (default all)")
+    ap.add_argument("--x", default=None, metavar="X,...",
+                    help="--counts-only: only these of the sizes' x values (R, or M)")
     ap.add_argument("--block", type=int, default=None,
                     help="--paths-only: the lazy path's block side (default: the engine's, paths.BLOCK_SIDE)")
     ap.add_argument("--rules", default=None, metavar="RULE,...",
                     help="--paths-only: the stop rules to measure (default both); the others' rows are kept")
     a = ap.parse_args(argv)
     from .measure import (
-        COUNT_RUNS,
         PATH_RULES,
         PATH_SIZES,
         calibrate_here,
@@ -319,10 +320,12 @@ def main(argv: list[str] | None = None) -> int:
                 a.paths_only or (a.counts_only and a.block is None and a.rules is None)):
             raise CalibrationError("--sizes, --block and --rules go with --paths-only (--sizes also with "
                                    "--counts-only)")
+        if a.x is not None and not a.counts_only:
+            raise CalibrationError("--x goes with --counts-only")
         if a.counts_only:
             if a.samples < 1:
                 raise CalibrationError(f"--samples {a.samples}: at least one sample")
-            runs = parse_count_sizes(a.sizes) if a.sizes is not None else COUNT_RUNS
+            runs = parse_count_sizes(a.sizes, a.x)
             remeasure_counts(a.out or user_calibration_path(), samples=a.samples, runs=runs)
             return 0
         if a.paths_only:

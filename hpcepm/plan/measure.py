@@ -545,10 +545,12 @@ def _earlier_paths(before: Any, entries: dict, rules: Sequence[str], sizes: Sequ
 # engine runs alone would extrapolate 64-256x in N (its stopped counts near R_c(N), which moves with N, were
 # 4-5x too high at 2D L = 1024 and 2048). (D, L): (stop rules, x values); the full runs stop at the sizes
 # where a run to gamma_max still takes about a minute on the lazy path.
+# Near R_c(N) (2D: 0.24 / 0.26 / 0.28 at L = 512 / 1024 / 2048) the stopped counts change steeply with R,
+# hence the denser values there.
 COUNT_RUNS: dict[tuple[int, int], tuple[tuple[str, ...], tuple[float, ...]]] = {
-    (2, 512): (stops.NAMES, (0.2, 0.3, 0.4, 0.55)),
-    (2, 1024): (stops.NAMES, (0.2, 0.3, 0.4, 0.55)),
-    (2, 2048): (stops.EARLY, (0.2, 0.3, 0.4)),
+    (2, 512): (stops.NAMES, (0.2, 0.24, 0.3, 0.4, 0.55)),
+    (2, 1024): (stops.NAMES, (0.2, 0.24, 0.26, 0.28, 0.3, 0.4, 0.55)),
+    (2, 2048): (stops.EARLY, (0.2, 0.26, 0.28, 0.3, 0.4)),
     (3, 48): (stops.NAMES, (0.2, 0.3, 0.4, 0.55, 0.7)),
     (3, 64): (stops.NAMES, (0.2, 0.3, 0.4, 0.55, 0.7)),
     (3, 96): (stops.EARLY, (0.3, 0.4, 0.55)),
@@ -598,17 +600,39 @@ def count_points(
     return pts
 
 
-def parse_count_sizes(text: str) -> dict[tuple[int, int], tuple[tuple[str, ...], tuple[float, ...]]]:
-    """--sizes of --counts-only: a subset of COUNT_RUNS' (D, L) (their rules and x values); CalibrationError
-    naming one that is not there."""
+def parse_count_sizes(text: str | None, xs: str | None = None
+                      ) -> dict[tuple[int, int], tuple[tuple[str, ...], tuple[float, ...]]]:
+    """--sizes and --x of --counts-only: a subset of COUNT_RUNS' (D, L) (all of them without --sizes), each
+    with its rules and those of its x values in --x (all without it; a size with none of them is left
+    out); CalibrationError naming a size that is not there, an x that is none of the sizes', or an x that
+    is not a number."""
     from .calibrate import parse_sizes
 
+    keys = parse_sizes(text) if text is not None else list(COUNT_RUNS)
+    want = None
+    if xs is not None:
+        try:
+            want = [float(v) for v in xs.split(",")]
+        except ValueError:
+            raise CalibrationError(f"--x {xs}: numbers separated by commas (e.g. 0.24,0.26)") from None
     out = {}
-    for key in parse_sizes(text):
+    for key in keys:
         if key not in COUNT_RUNS:
             raise CalibrationError(f"--sizes {key[0]}:{key[1]}: not one of the count sizes "
                                    + ",".join(f"{d}:{L}" for d, L in COUNT_RUNS))
-        out[key] = COUNT_RUNS[key]
+        rules, have = COUNT_RUNS[key]
+        if want is None:
+            out[key] = (rules, have)
+            continue
+        sel = tuple(v for v in have if any(abs(v - w) < 1e-9 for w in want))
+        if sel:
+            out[key] = (rules, sel)
+    if want is not None:
+        every = {round(v, 9) for key in keys for v in COUNT_RUNS[key][1]}
+        bad = [v for v in want if round(v, 9) not in every]
+        if bad:
+            raise CalibrationError(f"--x {bad[0]:g}: none of the x values of the sizes ("
+                                   + ", ".join(f"{v:g}" for v in sorted(every)) + ")")
     return out
 
 
@@ -616,10 +640,13 @@ def remeasure_counts(path: str | Path, samples: int = 2,
                      runs: dict[tuple[int, int], tuple[Sequence[str], Sequence[float]]] = COUNT_RUNS,
                      log: Callable[[str], None] | None = print) -> CostModel:
     """Run the count points (count_points) of `runs` again and refit, keeping every other point of the
-    calibration at `path` (count points of other sizes included). Saved over `path`."""
+    calibration at `path` (count points of other sizes, x values or rules included: a measured (D, L, x,
+    rule) replaces its own points only). Saved over `path`."""
     old = CostModel.load(path)
     new = count_points(runs, samples, log=log)
-    keep = [p for p in old.points if not (p.source == COUNTS_ONLY and (p.dim, p.L) in runs)]
+    redone = {(p.dim, p.L, round(p.x, 9), p.stop) for p in new}
+    keep = [p for p in old.points
+            if not (p.source == COUNTS_ONLY and (p.dim, p.L, round(p.x, 9), p.stop) in redone)]
     meta = dict(old.meta)
     before = dict(meta.get("counts_measured") or {})
     sizes = sorted(set(before.get("sizes", [])) - {f"{d}:{L}" for d, L in runs}
