@@ -9,10 +9,10 @@
 #   L = 1024: 3 values around the expected peak, 4 samples (timings, a first look)
 #   2200 + 1100 + 1100 + 330 + 12 = 4742 tasks
 # Predicted cost (`--plan --slurm ntasks=33,cpus-per-task=1,time=12:00:00`, packaged calibration):
-#   0.81 core-hours (0.52 .. 1.35, 2 sigma), 92 s on 32 workers. Measured (`mpirun -n 2`, one worker, on
+#   0.79 core-hours (0.51 .. 1.31, 2 sigma), 89 s on 32 workers. Measured (`mpirun -n 2`, one worker, on
 #   the 2-core AMD EPYC machine of the calibration, the other core busy with a calibration run): 0.72
-#   core-hours of CPU in 44 min; per sample L = 256 / 512 / 1024 0.52 / 5.6 / 7.6 s against 0.50 / 6.5 /
-#   14.4 s predicted (the stopped samples near R_c of L = 1024 are priced high: docs/PLANNING.md, "Counts")
+#   core-hours of CPU in 44 min; per sample L = 256 / 512 / 1024 0.52 / 5.6 / 7.6 s against 0.50 / 6.4 /
+#   11 s predicted (the stopped samples near R_c of L = 1024 are priced high: docs/PLANNING.md, "Counts")
 name: paper-2d
 variant: standard
 seed: 2204106832

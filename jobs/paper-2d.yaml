@@ -20,15 +20,15 @@
 # time=24:00:00`, packaged calibration: one AMD EPYC machine, 2026-12-24; 2-sigma ranges, which a pilot's
 # `--calibrate` narrows; the lazy engine path of L >= 1024 priced by the calibration's measured lazy /
 # eager ratios: docs/PLANNING.md, "Engine path"):
-#   L = 256: 0.43 s per sample, 3.6 core-hours   L = 512: 5.2 s, 14     L = 1024: 19 s, 39
-#   L = 2048: 5.0 min, 3.7e2 (74 .. 1.9e3)       L = 4096: 118 min, 4.6e3 (5.1e2 .. 4.2e4)
-#   total 5.0e3 core-hours (6.1e2 .. 4.4e4); one 128-core node: 39 h of computing, 1 requeue;
+#   L = 256: 0.43 s per sample, 3.6 core-hours   L = 512: 5.1 s, 13     L = 1024: 17 s, 34
+#   L = 2048: 4.3 min, 3.2e2 (64 .. 1.6e3)       L = 4096: 110 min, 4.3e3 (4.8e2 .. 3.8e4)
+#   total 4.6e3 core-hours (5.7e2 .. 4.0e4); one 128-core node: 36 h of computing, 1 requeue;
 #   2.6 GiB per worker, result file 180 MiB, 66 GiB of checkpoints.
-#   L = 4096: 29.5 min per core sample, 15.8 h per high-wing one (3.8e3 of the total: the 2D full runs
+#   L = 4096: 19.7 min per core sample, 15.5 h per high-wing one (3.7e3 of the total: the 2D full runs
 #   keep L = 1024's measured ratio 0.36). On the eager path (the same calibration without its lazy /
-#   eager ratios): 2.4e4, 7.8 d.
-#   With the paper's lower counts on the high wings (400 / 400 / 200 / 100 at L = 512 .. 4096): 1.16e4
-#   (eager 4.2e4). The calibration before (its unit times from an Intel Xeon, counts extrapolated from
+#   eager ratios): 2.0e4, 6.4 d.
+#   With the paper's lower counts on the high wings (400 / 400 / 200 / 100 at L = 512 .. 4096): 1.11e4
+#   (eager 3.7e4). The calibration before (its unit times from an Intel Xeon, counts extrapolated from
 #   L <= 256) said 1.4e4 (3.2e4 with the paper's counts), 5.6e4 on the eager path; before the stop rules,
 #   every sample run to gamma_max, 2.8e5.
 # Error forecast (`hpcepm-campaign jobs/paper-2d.yaml --plan`: packaged measurements at 2D L = 32 / 64,
