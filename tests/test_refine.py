@@ -343,12 +343,18 @@ def test_runaway_pilot_fixture_is_the_issues(runaway_pilot):
 
 def _refine_subprocess(job: Path, h5: Path, out: Path, *extra: str, target: str | None = "0.1"
                        ) -> subprocess.Popen:
-    """The issue's command (--target-error 0.1 --budget 200000); target=None: the per-quantity defaults."""
+    """The issue's command (--target-error 0.1 --budget 200000); target=None: the per-quantity defaults.
+    The child starts with SIGINT at its default action, as under an interactive shell: a suite run in the
+    background (nohup, `cmd &` in a script) inherits SIGINT ignored, and Python then installs no
+    KeyboardInterrupt handler, so a Ctrl-C test would see the command finish (measured: exit 0)."""
+    import signal
+
     tflag = ["--target-error", target] if target is not None else []
     return subprocess.Popen(
         [sys.executable, "-m", "hpcepm.cli.campaign", str(job), "--refine", str(h5), "--out", str(out),
          *tflag, "--budget", "200000", *extra],
         cwd=job.parent, env=test_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # this checkout first on PYTHONPATH: scripts/mutants.py's copy runs its own hpcepm
 
 
