@@ -629,7 +629,7 @@ def test_calibrate_here_small(tmp_path):
     from hpcepm.plan.measure import packaged_count_points
 
     adopted = [p.to_json() for p in m.points if p.source == COUNTS_ONLY]
-    assert adopted and adopted == [p.to_json() for p in packaged_count_points()]
+    assert adopted and adopted == [p.to_json() for p in packaged_count_points()[0]]
     assert "adopted_from" in m.meta["counts_measured"]
     # the checks below are of this run's own tiny shapes: without the adopted 2D L >= 512
     m = build([p for p in m.points if p.source != COUNTS_ONLY], m.units, m.slowdown, m.meta,

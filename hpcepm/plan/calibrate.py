@@ -316,8 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     try:
-        if (a.block is not None or a.rules is not None or a.sizes is not None) and not (
-                a.paths_only or (a.counts_only and a.block is None and a.rules is None)):
+        if ((a.block is not None or a.rules is not None) and not a.paths_only) or (
+                a.sizes is not None and not (a.paths_only or a.counts_only)):
             raise CalibrationError("--sizes, --block and --rules go with --paths-only (--sizes also with "
                                    "--counts-only)")
         if a.x is not None and not a.counts_only:

@@ -207,10 +207,6 @@ class CountFits:
         return self.piece(N).predict(N, x)
 
     @property
-    def N_top(self) -> float:
-        return max(f.N_top for f in self.pieces)
-
-    @property
     def k_extrap(self) -> float:
         """The extrapolation term beyond N_top (the last window's)."""
         return self.pieces[-1].k_extrap
@@ -228,11 +224,9 @@ def fit_count(pts: list[Point], count: str) -> CountFits:
     """The piecewise counts fit of the module docstring on `pts` (one variant, D, gamma)."""
     Ls = sorted({p.L for p in pts})
     windows = [Ls[i : i + TOP_L] for i in range(max(1, len(Ls) - TOP_L + 1))]
-    pieces = [_fit_count_once([p for p in pts if p.L in w], count) for w in windows]
-    for f in pieces[:-1]:
-        f.k_extrap = 0.0  # a window's fit is only extrapolated beyond the largest L: the last one's
-    pieces[-1] = _fit_top(pts, count)
-    return CountFits(pieces)
+    # only the last window is extrapolated (beyond the largest L): it alone gets the measured k_extrap
+    inner = [_fit_count_once([p for p in pts if p.L in w], count) for w in windows[:-1]]
+    return CountFits([*inner, _fit_top(pts, count)])
 
 
 def _fit_top(pts: list[Point], count: str) -> CountFit:

@@ -28,7 +28,7 @@ from ..model import stops, variants
 from ..model.paths import EAGER, LAZY
 from ..model.precisions import DEFAULT as BASE_PRECISION
 from ..model.precisions import NAMES as PRECISION_NAMES
-from .calibrate import user_calibration_path
+from .calibrate import PACKAGED, user_calibration_path
 from .costmodel import PATH_SE_ONE, CalibrationError, CostModel, build
 from .counts import COUNTS, Point
 from .machinefit import COUNTS_ONLY
@@ -137,37 +137,27 @@ def engine_points(
                          for s in range(samples)]
                         if stops.FULL_RUN in rules else [])
                 for k, g in enumerate(sorted(gammas) if runs else ()):
-                    ts = np.array([r[k]["cpu" if threads == 1 else "wall"] for r in runs])
-                    counts = {c: float(np.mean([r[k][c] for r in runs])) for c in COUNTS}
-                    pts.append(
-                        Point(
-                            variant,
-                            dim,
-                            L,
-                            x,
-                            g,
-                            threads,
-                            samples,
-                            counts,
-                            float(ts.mean()),
-                            float(ts.std(ddof=1)) if samples > 1 else 0.0,
-                            "engine",
-                        )
-                    )
+                    pts.append(_mean_point([r[k] for r in runs], variant, dim, L, x, g, threads, "engine"))
                 for rule in (r for r in rules if r != stops.FULL_RUN):
                     ends = [profile_run(dim, L, x, s, (max(gammas),), variant, threads, rule, path=EAGER)[-1]
                             for s in range(samples)]
-                    ts = np.array([r["cpu" if threads == 1 else "wall"] for r in ends])
-                    pts.append(Point(variant, dim, L, x, max(gammas), threads, samples,
-                                     {c: float(np.mean([r[c] for r in ends])) for c in COUNTS},
-                                     float(ts.mean()), float(ts.std(ddof=1)) if samples > 1 else 0.0,
-                                     "engine", rule))
+                    pts.append(_mean_point(ends, variant, dim, L, x, max(gammas), threads, "engine", rule))
             if log:
                 log(
                     f"engine runs D={dim} L={L}: {len(xs)} x {samples} samples to gamma {max(gammas):g} "
                     f"in {time.perf_counter() - t0:.1f} s"
                 )
     return pts
+
+
+def _mean_point(records: Sequence[dict[str, Any]], variant: str, dim: int, L: int, x: float, gamma: float,
+                threads: int, source: str, stop: str = stops.FULL_RUN, path: str = EAGER) -> Point:
+    """The Point of profile_run records of one (D, L, x, gamma, rule), one per seed: their mean counts and
+    the mean and sample standard deviation of their CPU seconds (wall seconds with several threads)."""
+    ts = np.array([r["cpu" if threads == 1 else "wall"] for r in records])
+    return Point(variant, dim, L, x, gamma, threads, len(records),
+                 {c: float(np.mean([r[c] for r in records])) for c in COUNTS},
+                 float(ts.mean()), float(ts.std(ddof=1)) if len(records) > 1 else 0.0, source, stop, path)
 
 
 def baseline_rss() -> int:
@@ -245,11 +235,11 @@ def calibrate_here(
     prec = measure_precision(precision_shapes, samples=max(2, samples), log=log)
     meta["baseline_rss"] = baseline_rss()
     meta["calibration_s"] = round(time.perf_counter() - t0, 1)
-    adopted = packaged_count_points()
+    adopted, how = packaged_count_points()
     if adopted:
         pts += adopted
-        meta["counts_measured"] = dict(CostModel.load(_packaged()).meta.get("counts_measured") or {}) | {
-            "adopted_from": "the packaged calibration (counts are those of any machine)"}
+        meta["counts_measured"] = how | {"adopted_from": "the packaged calibration (counts are those of any "
+                                         "machine)"}
     try:
         meta["loadavg_after"] = open("/proc/loadavg").read().split()[:3]
     except OSError:
@@ -262,19 +252,15 @@ def calibrate_here(
     return model, path
 
 
-def _packaged() -> Path:
-    from .calibrate import PACKAGED
-
-    return PACKAGED
-
-
-def packaged_count_points() -> list[Point]:
-    """The packaged calibration's count points (COUNTS_ONLY, count_points): the dynamics is deterministic
-    and the same on every machine and engine path, so a calibration measured elsewhere adopts them rather
-    than spending the hour they cost; [] where the package has none."""
-    if not _packaged().is_file():
-        return []
-    return [p for p in CostModel.load(_packaged()).points if p.source == COUNTS_ONLY]
+def packaged_count_points() -> tuple[list[Point], dict[str, Any]]:
+    """(the packaged calibration's count points (COUNTS_ONLY, count_points), its meta.counts_measured): the
+    dynamics is deterministic and the same on every machine and engine path, so a calibration measured
+    elsewhere adopts them rather than spending the hour they cost (calibrate_here); ([], {}) where the
+    package has none."""
+    if not PACKAGED.is_file():
+        return [], {}
+    m = CostModel.load(PACKAGED)
+    return [p for p in m.points if p.source == COUNTS_ONLY], dict(m.meta.get("counts_measured") or {})
 
 
 def remeasure_stops(path: str | Path, samples: int = 8, rules: Sequence[str] = stops.EARLY,
@@ -581,19 +567,12 @@ def count_points(
             for rule in rules:
                 if rule == stops.FULL_RUN:
                     runs_ = [profile_run(dim, L, x, s, gammas) for s in range(-(-samples // 2))]
-                    for k, g in enumerate(sorted(gammas)):
-                        ts = np.array([r[k]["cpu"] for r in runs_])
-                        pts.append(Point(variants.DEFAULT, dim, L, x, g, 1, len(runs_),
-                                         {c: float(np.mean([r[k][c] for r in runs_])) for c in COUNTS},
-                                         float(ts.mean()), float(ts.std(ddof=1)) if len(runs_) > 1 else 0.0,
-                                         COUNTS_ONLY, rule, path))
+                    pts += [_mean_point([r[k] for r in runs_], variants.DEFAULT, dim, L, x, g, 1, COUNTS_ONLY,
+                                        rule, path) for k, g in enumerate(sorted(gammas))]
                 else:
                     ends = [profile_run(dim, L, x, s, (max(gammas),), stop=rule)[-1] for s in range(samples)]
-                    ts = np.array([r["cpu"] for r in ends])
-                    pts.append(Point(variants.DEFAULT, dim, L, x, max(gammas), 1, samples,
-                                     {c: float(np.mean([r[c] for r in ends])) for c in COUNTS},
-                                     float(ts.mean()), float(ts.std(ddof=1)) if samples > 1 else 0.0,
-                                     COUNTS_ONLY, rule, path))
+                    pts.append(_mean_point(ends, variants.DEFAULT, dim, L, x, max(gammas), 1, COUNTS_ONLY,
+                                           rule, path))
                 if log:
                     log(f"counts D={dim} L={L} x={x:g} stop {rule} ({path} path): "
                         f"{time.perf_counter() - t0:.0f} s so far")
@@ -649,8 +628,7 @@ def remeasure_counts(path: str | Path, samples: int = 2,
             if not (p.source == COUNTS_ONLY and (p.dim, p.L, round(p.x, 9), p.stop) in redone)]
     meta = dict(old.meta)
     before = dict(meta.get("counts_measured") or {})
-    sizes = sorted(set(before.get("sizes", [])) - {f"{d}:{L}" for d, L in runs}
-                   | {f"{d}:{L}" for d, L in runs})
+    sizes = sorted(set(before.get("sizes", [])) | {f"{d}:{L}" for d, L in runs})
     meta["counts_measured"] = machine_meta() | {"samples": samples, "sizes": sizes}
     model = build(keep + new, old.units, old.slowdown, meta, precision=old.precision, paths=old.paths)
     model.save(path)
