@@ -306,6 +306,22 @@ def add_bounds(ev_c, ev_d, e_lo, e_hi, geo, z_w):
                     z.keyD[b] = kd
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _kernel_row(ev_c, e, i0, i1, o2, n0, n1, n2):
+    """(start of the kernel row G(i0 - x0, i1 - x1, .), column o2 - x2) of event e, both periodic, for the
+    segment whose first site is (i0, i1, o2)."""
+    g0 = i0 - ev_c[0, e]
+    if g0 < 0:
+        g0 += n0
+    g1 = i1 - ev_c[1, e]
+    if g1 < 0:
+        g1 += n1
+    c = o2 - ev_c[2, e]
+    if c < 0:
+        c += n2
+    return (g0 * n1 + g1) * n2, c
+
+
 @numba.njit(cache=True, nogil=True)
 def _add_events(s, g, geo, r, ev_c, ev_d, e_lo, e_hi):
     """s_j += d_e G(j - x_e) on the b2 sites of segment r, events e_lo .. e_hi - 1 in order (sparse._add's
@@ -320,32 +336,12 @@ def _add_events(s, g, geo, r, ev_c, ev_d, e_lo, e_hi):
     for e in range(e_lo, e_hi):
         f = e + PREFETCH
         if f < e_hi:
-            p0 = i0 - ev_c[0, f]
-            if p0 < 0:
-                p0 += n0
-            p1 = i1 - ev_c[1, f]
-            if p1 < 0:
-                p1 += n1
-            pc = o2 - ev_c[2, f]
-            if pc < 0:
-                pc += n2
-            pr = (p0 * n1 + p1) * n2
+            pr, pc = _kernel_row(ev_c, f, i0, i1, o2, n0, n1, n2)
             _prefetch(g, pr + pc)
             _prefetch(g, pr + min(pc + b2 - 1, n2 - 1))
         dv = ev_d[e]
-        x0 = ev_c[0, e]
-        x1 = ev_c[1, e]
-        x2 = ev_c[2, e]
-        g0 = i0 - x0
-        if g0 < 0:
-            g0 += n0
-        g1 = i1 - x1
-        if g1 < 0:
-            g1 += n1
-        c = o2 - x2
-        if c < 0:
-            c += n2
-        gr = (g0 * n1 + g1) * n2 + c
+        pr, c = _kernel_row(ev_c, e, i0, i1, o2, n0, n1, n2)
+        gr = pr + c
         h = n2 - c
         if h >= b2:
             for t in range(b2):
